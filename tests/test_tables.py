@@ -31,8 +31,11 @@ def rates(sr: float, gc: float, episodes: int = 10) -> dict:
     return {"episodes": episodes, "SR": sr, "GC": gc, "PLWSR": sr / 2, "PLWGC": gc / 2}
 
 
-def write_run(eval_dir: Path, planner: str, split: str, sr: float = 0.31, gc: float = 0.45, **extra) -> Path:
-    """A metrics.json shaped like `hplan eval`'s, under <eval_dir>/<planner>-<split>/."""
+def write_run(
+    eval_dir: Path, planner: str, split: str, sr: float = 0.31, gc: float = 0.45, config: str | None = None, **extra
+) -> Path:
+    """A metrics.json shaped like `hplan eval`'s, under <eval_dir>/<planner>-<split>/, and `config` as its
+    config.yaml where given."""
     metrics = {
         "stage": "eval",
         "split": split,
@@ -56,6 +59,8 @@ def write_run(eval_dir: Path, planner: str, split: str, sr: float = 0.31, gc: fl
     folder = eval_dir / f"{planner}-{split}"
     folder.mkdir(parents=True)
     (folder / "metrics.json").write_text(json.dumps(metrics))
+    if config is not None:
+        (folder / "config.yaml").write_text(config)
     return folder
 
 
@@ -75,7 +80,7 @@ def test_table2_percent_cells_and_extra_planners(tmp_path):
         write_run(tmp_path, planner, "valid_unseen", sr=0.05 * i, gc=0.3)
     write_run(tmp_path, "react", "valid_unseen", sr=0.123, gc=0.456)  # another planner, one split only
     df, prov = tables.table2(tmp_path)
-    assert list(df.index) == [*tables.PLANNERS, "react"]
+    assert list(df.index) == [*tables.PLANNERS, "react", "paper: HLSM", "paper: Socratic-Planner"]
     assert df.loc["hindsight", "valid_seen SR"] == 0.0
     assert df.loc["llm_planner", "valid_seen GC"] == 20.0
     assert df.loc["oracle", "valid_seen SR"] == 30.0 and df.loc["oracle", "valid_unseen SR"] == 15.0
@@ -173,19 +178,25 @@ def test_write_table_writes_three_formats_and_csv_parses_back(tmp_path):
 
     md = (out / "table2.md").read_text().splitlines()
     assert md[0].startswith("> Table 2:") and "> - LLM: offline in-context backend (no LLM)" in md
-    assert "| hindsight | 31.0 | 45.0 | 31.0 | 45.0 | — | — | — | — |" in md
+    assert "| hindsight | 31.0 | 45.0 | 31.0 | 45.0 | Hindsight Planner | 25.61 | 34.95 | 19.00 | 29.90 |" in md
+    assert "| open_loop | 31.0 | 45.0 | 31.0 | 45.0 | — | — | — | — | — |" in md
+    assert "| paper: HLSM | — | — | — | — | HLSM | 29.63 | 38.74 | 18.28 | 31.24 |" in md
 
     csv = (out / "table2.csv").read_text()
     assert csv.startswith("# Table 2:") and "# LLM: offline in-context backend (no LLM)" in csv
     back = read_csv(out / "table2.csv")
-    assert list(back.index) == list(tables.PLANNERS)
+    assert list(back.index) == [*tables.PLANNERS, "paper: HLSM", "paper: Socratic-Planner"]
     assert back.loc["open_loop", "valid_unseen GC"] == 45.0
-    assert back["paper valid_seen SR"].isna().all()
+    assert back.loc["llm_planner", "paper valid_unseen GC"] == 25.35
+    assert back.loc["paper: Socratic-Planner", "paper model"] == "Socratic-Planner"
+    assert back.loc[["open_loop", "oracle"], "paper valid_seen SR"].isna().all()
+    assert back.loc[["paper: HLSM", "paper: Socratic-Planner"], "valid_seen SR"].isna().all()
 
     tex = (out / "table2.tex").read_text().splitlines()
     assert tex[0].startswith("% Table 2:") and "% LLM: offline in-context backend (no LLM)" in tex
     assert r"planner & valid\_seen SR & valid\_seen GC" in "\n".join(tex)
-    assert r"llm\_planner & 31.0 & 45.0 & 31.0 & 45.0 & --- & --- & --- & --- \\" in tex
+    assert r"llm\_planner & 31.0 & 45.0 & 31.0 & 45.0 & LLM-Planner & 13.53 & 28.28 & 12.92 & 25.35 \\" in tex
+    assert r"oracle & 31.0 & 45.0 & 31.0 & 45.0 & --- & --- & --- & --- & --- \\" in tex
     assert r"\end{tabular}" in tex
 
     tables.write_table("table2", df.iloc[:1], "a plain header\nsecond line", out)  # replaces in place
@@ -196,3 +207,147 @@ def test_write_table_writes_three_formats_and_csv_parses_back(tmp_path):
 def test_write_table_refuses_a_path_as_name(tmp_path):
     with pytest.raises(UsageError, match="not a table name"):
         tables.write_table("../table2", pd.DataFrame(), "h", tmp_path)
+
+
+# The paper's figures as its text prints them (arXiv 2412.19562): spot values that catch a transcription error.
+PAPER_TABLE4_TEXT = {
+    "look_at_obj_in_light": 2.07,
+    "pick_and_place_simple": 2.48,
+    "pick_two_obj_and_place": 5.70,
+    "pick_and_place_with_movable_recep": 5.63,
+    "pick_clean_then_place_in_recep": 7.25,
+    "pick_cool_then_place_in_recep": 10.36,
+    "pick_heat_then_place_in_recep": 12.78,
+}
+LOW_INST_CONFIG = "planner:\n  name: llm_planner\n  kind: llm_planner\n  step_instructions: true\n"
+
+
+def paper_columns(df: pd.DataFrame, row: str, splits=tables.SPLITS) -> dict[str, float]:
+    return {f"{s} {m}": df.loc[row, f"paper {s} {m}"] for s in splits for m in ("SR", "GC")}
+
+
+def test_table2_sets_the_papers_same_controller_rows_beside_ours(tmp_path):
+    all_runs(tmp_path, tables.PLANNERS)
+    df, prov = tables.table2(tmp_path)
+    valid = {k: v for k, v in tables.PAPER_TABLE2["Hindsight Planner"].items() if k.startswith("valid")}
+    assert paper_columns(df, "hindsight") == valid
+    assert df.loc["hindsight", "paper valid_seen SR"] == 25.61 and df.loc["hindsight", "paper valid_unseen SR"] == 19.0
+    assert df.loc["llm_planner", "paper model"] == "LLM-Planner"
+    llm_planner = {"valid_seen SR": 13.53, "valid_seen GC": 28.28, "valid_unseen SR": 12.92, "valid_unseen GC": 25.35}
+    assert paper_columns(df, "llm_planner") == llm_planner
+    for model in ("HLSM", "Socratic-Planner"):
+        row = f"paper: {model}"
+        assert paper_columns(df, row) == {k: tables.PAPER_TABLE2[model][k] for k in paper_columns(df, row)}
+        assert all(math.isnan(df.loc[row, f"{s} {m}"]) for s in tables.SPLITS for m in ("SR", "GC"))
+    assert df.loc["paper: Socratic-Planner", "paper valid_seen GC"] == 25.47
+    assert all(math.isnan(v) for v in paper_columns(df, "oracle").values())
+    assert "rows named paper: are the paper's only" in str(prov)
+    assert "low inst." not in str(prov)
+
+
+def test_low_inst_llm_planner_has_no_valid_split_figure_and_says_so(tmp_path):
+    all_runs(tmp_path, ["hindsight", "open_loop", "oracle"])
+    for split in tables.SPLITS:
+        write_run(tmp_path, "llm_planner", split, config=LOW_INST_CONFIG)
+    df, prov = tables.table2(tmp_path)
+    assert df.loc["llm_planner", "paper model"] == "LLM-Planner (low inst.)"
+    assert all(math.isnan(v) for v in paper_columns(df, "llm_planner").values())
+    assert paper_columns(df, "paper: LLM-Planner")["valid_seen SR"] == 13.53  # the paper's own row stays visible
+    text = str(prov)
+    assert "reports it on the test splits only" in text
+    assert "test_seen SR 18.80 GC 26.77, test_unseen SR 16.42 GC 23.37" in text
+    assert "run llm_planner-valid_seen: planner llm_planner" in text and "with step-by-step instructions" in text
+
+
+def test_one_row_with_and_without_step_instructions_is_refused(tmp_path):
+    all_runs(tmp_path, ["hindsight", "open_loop", "oracle"])
+    write_run(tmp_path, "llm_planner", "valid_seen", config=LOW_INST_CONFIG)
+    write_run(tmp_path, "llm_planner", "valid_unseen", config="planner:\n  step_instructions: false\n")
+    with pytest.raises(UsageError) as err:
+        tables.table2(tmp_path)
+    message = str(err.value)
+    assert f"{tmp_path / 'llm_planner-valid_seen'} was run with planner.step_instructions=true" in message
+    assert f"but {tmp_path / 'llm_planner-valid_unseen'} without" in message and err.value.exit_code == 2
+
+
+def test_a_run_config_that_is_not_yaml_is_named(tmp_path):
+    write_run(tmp_path, "hindsight", "valid_seen", config="planner: [unclosed\n")
+    with pytest.raises(UsageError, match=r"config.yaml is not a run's config .*: run `hplan eval --split valid_seen"):
+        tables.load_run(tmp_path, "hindsight", "valid_seen")
+
+
+def test_table3_paper_figures_and_differences_to_the_base_method(tmp_path):
+    for split in tables.SPLITS:
+        write_run(tmp_path, "hindsight", split, sr=0.30)
+        write_run(tmp_path, "no_adapter", split, sr=0.25)
+        write_run(tmp_path, "no_hindsight", split, sr=0.301)
+    df, prov = tables.table3(tmp_path)
+    for planner, label in tables.ABLATIONS.items():
+        assert paper_columns(df, label) == tables.PAPER_TABLE3[planner]
+    assert df.loc["Hindsight Planner", "paper valid_seen SR"] == 25.61
+    # the paper's text: removing the Adapter drops SR by 2.44 and 4.01, removing hindsight by 2.08 and 2.68
+    assert df.loc["w/o Adapter", "paper Δ valid_seen SR"] == -2.44
+    assert df.loc["w/o Adapter", "paper Δ valid_unseen SR"] == -4.01
+    assert df.loc["w/o hindsight", "paper Δ valid_seen SR"] == -2.08
+    assert df.loc["w/o hindsight", "paper Δ valid_unseen SR"] == -2.68
+    assert df.loc["w/o Adapter", "Δ valid_seen SR"] == -5.0 and df.loc["w/o hindsight", "Δ valid_unseen SR"] == 0.1
+    assert df.loc["Hindsight Planner", "Δ valid_unseen SR"] == 0.0
+    tex = tables.write_table("table3", df, prov, tmp_path / "out")[2].read_text()
+    assert r"paper $\Delta$ valid\_seen SR" in tex and "& -5.0 &" in tex
+
+
+def test_table4_paper_column_is_the_papers_table4(tmp_path):
+    all_runs(tmp_path, ["hindsight"])
+    df, _ = tables.table4({"valid_seen": {}}, tmp_path)
+    assert tables.PAPER_TABLE4 == PAPER_TABLE4_TEXT
+    assert df["paper"].to_dict() == PAPER_TABLE4_TEXT
+
+
+def test_table5_paper_figures_per_task_type_in_hplans_names(tmp_path):
+    all_runs(tmp_path, tables.ABLATIONS, splits=["valid_seen"])
+    df, prov = tables.table5(tmp_path)
+    for planner, label in tables.ABLATIONS.items():
+        assert df[f"paper {label}"].drop("all").to_dict() == tables.PAPER_TABLE5[planner]
+        assert df.loc["all", f"paper {label}"] == tables.PAPER_TABLE3[planner]["valid_seen SR"]
+    # the paper's columns run examine, pick, clean, stack, pick two, heat, cool
+    assert df.loc["look_at_obj_in_light", "paper Hindsight Planner"] == 40.42
+    assert df.loc["pick_and_place_with_movable_recep", "paper Hindsight Planner"] == 9.56
+    assert df.loc["pick_heat_then_place_in_recep", "paper w/o hindsight"] == 7.47
+    assert df.loc["pick_cool_then_place_in_recep", "paper w/o hindsight"] == 10.31
+    assert df.loc["pick_clean_then_place_in_recep", "paper w/o Adapter"] == 8.93
+    assert "Examine, Pick, Clean, Stack, Pick Two, Heat, Cool are look_at_obj_in_light" in str(prov)
+
+
+def test_table5_on_another_split_has_no_paper_figures(tmp_path):
+    all_runs(tmp_path, tables.ABLATIONS, splits=["valid_unseen"])
+    df, prov = tables.table5(tmp_path, split="valid_unseen")
+    assert df.filter(like="paper").isna().all().all()
+    assert "the paper reports SR per task type on valid_seen only" in str(prov)
+
+
+def test_every_table_cites_the_paper_and_its_setting_beside_our_provenance(tmp_path):
+    all_runs(tmp_path, [*tables.PLANNERS, "no_adapter", "no_hindsight"])
+    made = {
+        "table2": tables.table2(tmp_path),
+        "table3": tables.table3(tmp_path),
+        "table4": tables.table4({"valid_seen": {}}, tmp_path),
+        "table5": tables.table5(tmp_path),
+    }
+    for name, (df, prov) in made.items():
+        for path in tables.write_table(name, df, prov, tmp_path / "out"):
+            text = path.read_text()
+            assert "arXiv:2412.19562" in text and "Hindsight Planner: A Closed-Loop Few-Shot Planner" in text
+            assert "paper's setting: GPT-4 Turbo at temperature 0, HLSM's pretrained" in text and "a single run" in text
+            assert "not comparable with the paper's GPT-4 Turbo figures" in text  # the offline backend
+            assert "LLM: offline in-context backend (no LLM)" in text and "executor: max_steps=1000" in text
+            assert "20 episodes, created 2026-12-12T20:00:00Z, git abc1234" in text and "splits: valid_seen" in text
+            assert "not found" not in text and "were not found" not in text
+
+
+def test_an_llm_run_is_not_called_the_offline_backend(tmp_path):
+    for planner in tables.ABLATIONS:
+        for split in tables.SPLITS:
+            write_run(tmp_path, planner, split, llm=GPT4)
+    text = str(tables.table3(tmp_path)[1])
+    assert "LLM: openai backend, model gpt-4-turbo" in text and "offline" not in text
+    assert "symbolic executor stands in for HLSM's controller" in text
