@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from hplan.alfred.dataset import Episode, check_split, load_episodes, read_split_file
+from hplan.alfred.dataset import Episode, check_split, config_episodes, read_split_file
 from hplan.alfred.stats import split_stats
 from hplan.alfred.vocab import TASK_TYPES
 from hplan.config import compose
@@ -52,7 +52,7 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def episodes_of(cfg: Any, split: str, limit: int | None = None) -> list[Episode]:
-    episodes = load_episodes(Path(cfg.data.root), cfg.data.split_file, split, Path(cfg.data.cache_dir))
+    episodes = config_episodes(cfg.data, split)
     return episodes[:limit] if limit else episodes
 
 
@@ -68,8 +68,9 @@ def progress_bar() -> Progress:
     )
 
 
-def pct(x: float) -> str:
-    return f"{100 * x:.2f}"
+def pct(x: float | None) -> str:
+    """A rate as percent; — where it is undefined (no episodes)."""
+    return "—" if x is None else f"{100 * x:.2f}"
 
 
 def metrics_table(metrics: dict[str, Any], title: str) -> Table:
@@ -143,11 +144,11 @@ def data_check(
 ) -> None:
     """Validate every file of the chosen splits; list each problem and go on. Exit 1 if any."""
     cfg = compose(ctx.args)
-    root = Path(cfg.data.root)
-    splits = split or sorted(read_split_file(root, cfg.data.split_file))
+    root, cap = Path(cfg.data.root), cfg.data.max_file_mb
+    splits = split or sorted(read_split_file(root, cfg.data.split_file, cap))
     problems = 0
     for name in splits:
-        for err in check_split(root, cfg.data.split_file, name):
+        for err in check_split(root, cfg.data.split_file, name, cap):
             problems += 1
             console.print(f"{err.path}: {err.problem}", highlight=False, soft_wrap=True)
     if problems:
@@ -256,6 +257,7 @@ def merge(ctx: typer.Context, split: str = typer.Option(None, help="The split (d
 
 
 @app.command(context_settings={**EXTRA, "help_option_names": []})
+@reports_errors
 def sweep(ctx: typer.Context) -> None:
     """A Hydra multirun of `hplan eval` (joblib launcher locally, hydra/launcher=slurm on a cluster), e.g.
     `hplan sweep hydra/launcher=joblib eval.num_shards=2 eval.shard=0,1`; then `hplan merge`."""

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import get_args, get_type_hints
 
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
@@ -31,6 +32,9 @@ class DataConfig:
     root: str = "???"
     split_file: str = "splits/oct21.json"
     cache_dir: str = "data/cache"
+    # no ALFRED file comes near this (the largest, splits/oct21.json, is 2.7 MB; a trajectory at most 56 kB):
+    # a larger one is damaged or not ALFRED's, and reading it could exhaust memory
+    max_file_mb: float = 64.0
 
 
 @dataclass
@@ -146,36 +150,114 @@ def compose(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
     return cfg
 
 
-def _check(ok: bool, key: str, value: Any, rule: str) -> None:
-    if not ok:
-        raise UsageError(f"invalid config value {key}={value}: {rule}")
+@dataclass(frozen=True)
+class Range:
+    """The values a numeric config field may take: finite, from `low` (excluded when `open_low`) to `high`."""
+
+    low: float
+    high: float = math.inf
+    open_low: bool = False
+
+    def holds(self, value: float) -> bool:
+        above = value > self.low if self.open_low else value >= self.low
+        return math.isfinite(value) and above and value <= self.high
+
+    def __str__(self) -> str:
+        if self.high == math.inf:
+            return f"{'>' if self.open_low else '>='} {self.low:g}"
+        return f"in {'(' if self.open_low else '['}{self.low:g}, {self.high:g}]"
+
+
+POSITIVE = Range(0, open_low=True)
+NON_NEGATIVE = Range(0)
+AT_LEAST_ONE = Range(1)
+PROBABILITY = Range(0, 1)
+
+# The allowed range of every numeric field of the schema, checked once after composition (a test keeps this
+# table and the schema in step). Bounds that depend on the data (shards per split, pool size per task type)
+# are checked where the data is read, with `check_at_most`.
+RANGES: dict[str, Range] = {
+    "data.max_file_mb": POSITIVE,
+    "executor.max_steps": AT_LEAST_ONE,
+    "executor.max_fails": AT_LEAST_ONE,
+    "executor.grid": POSITIVE,
+    "executor.view_radius": NON_NEGATIVE,
+    "executor.visible_distance": NON_NEGATIVE,
+    "executor.interact_failure_prob": PROBABILITY,
+    "executor.nav_failure_prob": PROBABILITY,
+    "executor.seed": NON_NEGATIVE,
+    "llm.timeout_s": POSITIVE,
+    "llm.max_retries": NON_NEGATIVE,
+    "llm.concurrency": AT_LEAST_ONE,
+    "llm.max_cost_usd": NON_NEGATIVE,
+    "llm.temperature": Range(0, 2),  # OpenAI's range
+    "planner.breadth": AT_LEAST_ONE,
+    "planner.width": AT_LEAST_ONE,
+    "planner.depth": AT_LEAST_ONE,
+    "planner.k_adapter": AT_LEAST_ONE,
+    "planner.k_actor": AT_LEAST_ONE,
+    "planner.k_critic": AT_LEAST_ONE,
+    "planner.max_planning_steps": AT_LEAST_ONE,
+    "pool.per_type": AT_LEAST_ONE,
+    "pool.seed": NON_NEGATIVE,
+    "collect.limit": AT_LEAST_ONE,
+    "eval.limit": AT_LEAST_ONE,
+    "eval.concurrency": AT_LEAST_ONE,
+    "eval.shard": NON_NEGATIVE,
+    "eval.num_shards": AT_LEAST_ONE,
+}
+
+CHOICES: dict[str, tuple[str, ...]] = {
+    "planner.kind": ("hindsight", "llm_planner", "oracle"),
+    "planner.generator": ("symbolic", "llm"),
+    "llm.backend": ("offline", "litellm"),
+}
+
+
+def numeric_fields(schema: type = Config, prefix: str = "") -> dict[str, tuple[type, bool]]:
+    """Every int or float field of the schema by dotted key: (int or float, whether it may be null)."""
+    out: dict[str, tuple[type, bool]] = {}
+    hints = get_type_hints(schema)
+    for f in fields(schema):
+        kind, key = hints[f.name], prefix + f.name
+        if is_dataclass(kind):
+            out |= numeric_fields(kind, f"{key}.")
+            continue
+        kinds = set(get_args(kind)) or {kind}
+        number = kinds - {type(None)}
+        if number in ({int}, {float}):
+            out[key] = (number.pop(), type(None) in kinds)
+    return out
 
 
 def validate(cfg: DictConfig) -> None:
-    """Range checks that the types alone cannot express."""
-    ex = cfg.executor
-    _check(ex.max_steps >= 1, "executor.max_steps", ex.max_steps, "must be at least 1")
-    _check(ex.max_fails >= 1, "executor.max_fails", ex.max_fails, "must be at least 1")
-    _check(ex.grid > 0, "executor.grid", ex.grid, "must be positive")
-    _check(ex.view_radius >= 0, "executor.view_radius", ex.view_radius, "must be non-negative")
-    _check(ex.visible_distance >= 0, "executor.visible_distance", ex.visible_distance, "must be non-negative")
-    for key in ("interact_failure_prob", "nav_failure_prob"):
-        _check(0.0 <= ex[key] <= 1.0, f"executor.{key}", ex[key], "must lie in [0, 1]")
-    p = cfg.planner
-    _check(p.kind in ("hindsight", "llm_planner", "oracle"), "planner.kind", p.kind, "hindsight, llm_planner or oracle")
-    _check(p.generator in ("symbolic", "llm"), "planner.generator", p.generator, "symbolic or llm")
-    for key in ("breadth", "width", "depth", "k_adapter", "k_actor", "k_critic", "max_planning_steps"):
-        _check(p[key] >= 1, f"planner.{key}", p[key], "must be at least 1")
-    llm = cfg.llm
-    _check(llm.backend in ("offline", "litellm"), "llm.backend", llm.backend, "offline or litellm")
-    _check(llm.concurrency >= 1, "llm.concurrency", llm.concurrency, "must be at least 1")
-    _check(cfg.pool.per_type >= 1, "pool.per_type", cfg.pool.per_type, "must be at least 1")
-    _check(cfg.eval.concurrency >= 1, "eval.concurrency", cfg.eval.concurrency, "must be at least 1")
-    _check(cfg.eval.num_shards >= 1, "eval.num_shards", cfg.eval.num_shards, "must be at least 1")
-    _check(0 <= cfg.eval.shard < cfg.eval.num_shards, "eval.shard", cfg.eval.shard, "must lie in [0, num_shards)")
+    """What the types alone cannot express: every numeric field within its range, the named choices, and a
+    shard within the shards. One UsageError (exit 2) names the first field that is out, with its range."""
+    for key, (kind, nullable) in numeric_fields().items():
+        value = OmegaConf.select(cfg, key)
+        if not (nullable if value is None else RANGES[key].holds(value)):
+            what = "an integer" if kind is int else "a finite number"
+            _refuse(key, value, f"must be {what} {RANGES[key]}{' or null' if nullable else ''}")
+    for key, choices in CHOICES.items():
+        value = OmegaConf.select(cfg, key)
+        if value not in choices:
+            _refuse(key, value, f"must be one of {', '.join(choices)}")
+    if cfg.eval.shard >= cfg.eval.num_shards:
+        _refuse("eval.shard", cfg.eval.shard, f"must be an integer >= 0 and < eval.num_shards ({cfg.eval.num_shards})")
+
+
+def check_at_most(key: str, value: int, most: int, why: str) -> None:
+    """A bound that only the data knows (the episodes of a split, the trials of a task type), checked before
+    anything is written: exit 2 with the range, like `validate`."""
+    if value > most:
+        _refuse(key, value, f"must be an integer in [1, {most}] ({why})")
+
+
+def _refuse(key: str, value: object, rule: str) -> None:
+    raise UsageError(f"invalid config value {key}={value}: {rule}")
 
 
 def config_hash(node: DictConfig) -> str:
     """A short stable hash of a config node, written into artifact headers so runs never mix."""
-    text = json.dumps(OmegaConf.to_container(node, resolve=True), sort_keys=True)
+    text = json.dumps(OmegaConf.to_container(node, resolve=True), sort_keys=True, allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -15,7 +15,7 @@ from hplan.alfred.dataset import Episode
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import Subgoal
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.config import ExecutorConfig
+from hplan.config import ExecutorConfig, check_at_most
 from hplan.llm.prompt import Sample, Step
 from hplan.sim.executor import start_episode
 
@@ -26,11 +26,12 @@ def choose(episodes: list[Episode], per_type: int, seed: int) -> list[Episode]:
     by_type: dict[str, dict[str, list[Episode]]] = {}
     for e in episodes:
         by_type.setdefault(e.trial.task_type, {}).setdefault(e.trial.task, []).append(e)
+    fewest = min(TASK_TYPES, key=lambda t: len(by_type.get(t, {})))
+    most = len(by_type.get(fewest, {}))
+    check_at_most("pool.per_type", per_type, most, f"{fewest} has {most} train trials, the fewest of a task type")
     chosen = []
     for task_type in TASK_TYPES:
-        trials = by_type.get(task_type, {})
-        if len(trials) < per_type:
-            raise ValueError(f"{task_type} has {len(trials)} trials, fewer than the {per_type} asked")
+        trials = by_type[task_type]
         for task in rng.sample(sorted(trials), per_type):
             chosen.append(rng.choice(trials[task]))
     return chosen

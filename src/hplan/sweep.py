@@ -1,15 +1,23 @@
 """`hplan sweep`: a Hydra multirun of `hplan eval` over shards and/or variants, through Hydra's launcher
 plugins (joblib on one machine, submitit on a SLURM cluster). Each job writes its own run folder; `hplan
-merge` joins the shards. Jobs share the SQLite response cache, which is safe for concurrent writers."""
+merge` joins the shards. Jobs share the SQLite response cache, which is safe for concurrent writers.
+
+Every job's config (and its shard of its split) is checked before any job starts, so a bad override is
+refused whole with one line and exit 2, never half-way through a sweep with Hydra's traceback."""
 
 from __future__ import annotations
 
+import os
 import sys
 
 import hydra
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
-from hplan.config import CONF_DIR, validate
+from hplan.config import CONF_DIR, compose, validate
+from hplan.errors import UsageError
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
@@ -22,7 +30,31 @@ def _job(cfg: DictConfig) -> dict:
     return evaluate(cfg, cfg.eval.split)["overall"]
 
 
+def jobs(overrides: list[str]) -> list[list[str]]:
+    """The override list of each job of the sweep, as Hydra's basic sweeper expands them."""
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+        return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
+    except HydraException as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise UsageError(f"invalid sweep override ({first}); see `conf/` for the valid keys") from None
+
+
 def run_sweep(overrides: list[str]) -> None:
-    """Hydra reads its arguments from sys.argv: hand it `-m` and the overrides."""
+    """Check every job, then hand Hydra `-m` and the overrides (it reads them from sys.argv). A job that
+    fails raises its own error here (HYDRA_FULL_ERROR), for the CLI to report in one line."""
+    from hplan.stages.pipeline import eval_episodes
+
+    for job in jobs(overrides):
+        cfg = compose(job)
+        eval_episodes(cfg, cfg.eval.split)
     sys.argv = ["hplan-sweep", "-m", *overrides]
-    _job()
+    before = os.environ.get("HYDRA_FULL_ERROR")
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        _job()
+    finally:
+        if before is None:
+            del os.environ["HYDRA_FULL_ERROR"]
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = before

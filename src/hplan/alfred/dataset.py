@@ -10,17 +10,25 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
+import re
+import stat
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from hplan.alfred.rollout import Subgoal, expert_rollout
-from hplan.alfred.vocab import OBJECT_TYPES, TASK_TYPES, type_of_id
-from hplan.errors import DataError, UsageError
+from hplan.alfred.vocab import INTERACTIONS, OBJECT_TYPES, TASK_TYPES, type_of_id
+from hplan.config import DataConfig
+from hplan.errors import DataError, HplanError, UsageError
 
-INDEX_VERSION = 4  # bump whenever what the index holds changes
+INDEX_VERSION = 5  # bump whenever what the index holds (or what a valid trajectory is) changes
 PDDL_KEYS = ("object_target", "parent_target", "toggle_target", "mrecep_target", "object_sliced")
+MAX_FILE_MB = DataConfig.max_file_mb
+REDOWNLOAD = "re-download this trajectory or fix the file"
+SPLIT_FIX = "point data.split_file at ALFRED's oct21.json"
 
 
 @dataclass(frozen=True)
@@ -101,10 +109,72 @@ class Episode:
         }
 
 
+# --- reading a data file -------------------------------------------------------------------------
+
+_NOT_REGULAR = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a FIFO", stat.S_IFCHR: "a device", stat.S_IFBLK: "a device"}
+
+
+def _regular(path: Path, st: os.stat_result, max_file_mb: float, what: str, fix: str) -> os.stat_result:
+    """`st` if it is a regular file within the size cap: a FIFO would block forever, a device or a huge file
+    would fill memory."""
+    if not stat.S_ISREG(st.st_mode):
+        kind = _NOT_REGULAR.get(stat.S_IFMT(st.st_mode), "a special file")
+        raise DataError(path, f"{what} is {kind}, not a regular file", fix)
+    if st.st_size > max_file_mb * 2**20:
+        raise DataError(
+            path,
+            f"{what} is {st.st_size / 2**20:.1f} MB, over the data.max_file_mb={max_file_mb:g} cap",
+            f"{fix}, or raise data.max_file_mb if the file is genuine",
+        )
+    return st
+
+
+def _unreadable(path: Path, exc: OSError, what: str, fix: str) -> DataError:
+    if isinstance(exc, FileNotFoundError):
+        return DataError(path, f"{what} is missing", fix)
+    if isinstance(exc, PermissionError):
+        return DataError(path, f"{what} cannot be read (permission denied)", "make it readable (chmod a+r)")
+    return DataError(path, f"{what} cannot be read ({exc.strerror or exc})", fix)
+
+
+def stat_data_file(path: Path, max_file_mb: float, what: str, fix: str) -> os.stat_result:
+    """os.stat of a data file (symlinks followed), refused unless it is a regular file within the cap."""
+    try:
+        return _regular(path, os.stat(path), max_file_mb, what, fix)
+    except OSError as exc:
+        raise _unreadable(path, exc, what, fix) from None
+
+
+def read_data_file(path: Path, max_file_mb: float, what: str, fix: str) -> bytes:
+    """The bytes of a data file, opened only once it is known to be a regular file within the cap (and
+    non-blocking, and checked again once open, in case it was swapped in between); a DataError otherwise."""
+    stat_data_file(path, max_file_mb, what, fix)
+    try:
+        with open(os.open(path, os.O_RDONLY | os.O_NONBLOCK), "rb") as f:
+            _regular(path, os.fstat(f.fileno()), max_file_mb, what, fix)
+            data = f.read(int(max_file_mb * 2**20) + 1)
+    except OSError as exc:
+        raise _unreadable(path, exc, what, fix) from None
+    if len(data) > max_file_mb * 2**20:  # it grew after the check
+        raise DataError(path, f"{what} is over the data.max_file_mb={max_file_mb:g} cap", fix)
+    return data
+
+
+def read_json(path: Path, max_file_mb: float, what: str, fix: str) -> Any:
+    """A data file's JSON; NaN and Infinity are kept here, to be refused by the checks with their key."""
+    text = read_data_file(path, max_file_mb, what, fix)
+    try:
+        return json.loads(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise DataError(path, f"{what} is not UTF-8 text", fix) from None
+    except ValueError as exc:
+        raise DataError(path, f"{what} is not valid JSON, truncated? ({exc})", fix) from None
+
+
 # --- the split file -------------------------------------------------------------------------------
 
 
-def read_split_file(root: Path, split_file: str) -> dict[str, list[dict]]:
+def read_split_file(root: Path, split_file: str, max_file_mb: float = MAX_FILE_MB) -> dict[str, list]:
     """The split file: split name -> [{"task": ..., "repeat_idx": ...}, ...]."""
     path = root / split_file
     if not root.is_dir():
@@ -112,24 +182,34 @@ def read_split_file(root: Path, split_file: str) -> dict[str, list[dict]]:
             f"ALFRED data root {root} does not exist: download ALFRED's json_2.1.0 and set "
             "HPLAN_ALFRED_ROOT (or data.root=...) to the folder holding json_2.1.0/, splits/ and layouts/"
         )
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(path, "the split file is missing", "point data.split_file at ALFRED's oct21.json") from None
-    except (OSError, ValueError) as exc:
-        raise DataError(path, f"cannot read the split file ({exc})", "restore it from ALFRED's download") from None
+    splits = read_json(path, max_file_mb, "the split file", SPLIT_FIX)
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+        raise DataError(path, "the split file must map each split's name to a list of entries", SPLIT_FIX)
+    return splits
 
 
-def split_entries(root: Path, split_file: str, split: str) -> list[tuple[str, int]]:
+def split_entries(root: Path, split_file: str, split: str, max_file_mb: float = MAX_FILE_MB) -> list[tuple[str, int]]:
     """(task, repeat_idx) pairs of `split`, in the split file's order."""
-    splits = read_split_file(root, split_file)
+    splits = read_split_file(root, split_file, max_file_mb)
     if split not in splits:
         known = ", ".join(sorted(splits))
         raise UsageError(f"unknown split {split!r}: {root / split_file} holds {known}")
-    entries = [(e["task"], int(e["repeat_idx"])) for e in splits[split]]
-    if not entries:
-        raise UsageError(f"split {split!r} in {root / split_file} is empty: choose another split")
+    if not splits[split]:
+        raise DataError(root / split_file, f"split {split!r} is empty", "choose another split")
+    entries = []
+    for i, e in enumerate(splits[split]):
+        if not (isinstance(e, dict) and isinstance(e.get("task"), str) and _is_index(e.get("repeat_idx"))):
+            raise DataError(
+                root / split_file,
+                f'{split}[{i}] must be {{"task": "<task dir>/<trial dir>", "repeat_idx": <n >= 0>}}, got {_show(e)}',
+                SPLIT_FIX,
+            )
+        entries.append((e["task"], e["repeat_idx"]))
     return entries
+
+
+def _is_index(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def trial_path(root: Path, split: str, task: str) -> Path:
@@ -139,56 +219,167 @@ def trial_path(root: Path, split: str, task: str) -> Path:
 # --- one trajectory file --------------------------------------------------------------------------
 
 
-def _require(data: dict, keys: tuple[str, ...], where: str) -> None:
-    missing = [k for k in keys if k not in data]
-    if missing:
-        raise ValueError(f"missing key {where}{missing[0]}")
+def _show(value: object) -> str:
+    """A value as JSON writes it (NaN as NaN), shortened for a message."""
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
-def _check_type(object_type: str, where: str) -> None:
-    if object_type not in OBJECT_TYPES:
-        raise ValueError(f"unknown object type {object_type!r} in {where}")
+_WANT = {str: "a string", bool: "true or false", list: "a list", dict: "an object", float: "a finite number"}
 
 
-def parse_trial(path: Path, split: str, task: str) -> Trial:
-    """Read and validate one traj_data.json; any problem raises DataError naming the file."""
+class _Checker:
+    """Walks a trajectory and collects every problem, each named by its key path
+    (`plan.low_actions[3].api_action.objectId`), so that `hplan data check` can list them all."""
+
+    def __init__(self) -> None:
+        self.problems: list[str] = []
+
+    def value(self, value: Any, where: str, kind: type) -> Any:
+        """`value` if it is of `kind` (a float: any finite JSON number), else None and a problem."""
+        if kind is float:
+            ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        else:
+            ok = isinstance(value, kind)
+        if not ok:
+            self.problems.append(f"{where} must be {_WANT[kind]}, got {_show(value)}")
+            return None
+        return value
+
+    def field(self, node: dict, where: str, key: str, kind: type, optional: bool = False) -> Any:
+        path = _join(where, key)
+        if key not in node:
+            if not optional:
+                self.problems.append(f"missing key {path}")
+            return None
+        return self.value(node[key], path, kind)
+
+    def items(self, node: dict, where: str, key: str, kind: type, optional: bool = False) -> list[tuple[str, Any]]:
+        """(key path, item) of each item of the list node[key] that is of `kind`; a problem for each other."""
+        seq = self.field(node, where, key, list, optional)
+        path = _join(where, key)
+        out = [(f"{path}[{i}]", self.value(item, f"{path}[{i}]", kind)) for i, item in enumerate(seq or [])]
+        return [(p, item) for p, item in out if item is not None]
+
+    def object_type(self, object_type: str, where: str) -> None:
+        if object_type not in OBJECT_TYPES:
+            self.problems.append(f"unknown object type {object_type!r} in {where}")
+
+    def object_id(self, oid: str, where: str) -> None:
+        """An ALFRED objectId, `Type|x|y|z` (or a child's, `…|SinkBasin`), with finite coordinates."""
+        fields = oid.split("|")
+        if len(fields) < 4 or not all(_finite(f) for f in fields[1:4]):
+            self.problems.append(f"{where} must be an objectId Type|x|y|z with finite x, y, z, got {oid!r}")
+        else:
+            self.object_type(type_of_id(oid), where)
+
+    def object_id_field(self, node: dict, where: str, key: str) -> None:
+        if (oid := self.field(node, where, key, str)) is not None:
+            self.object_id(oid, _join(where, key))
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _finite(text: str) -> bool:
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise DataError(path, "the trajectory file is missing", "re-download ALFRED's json_2.1.0") from None
-    except UnicodeDecodeError:
-        raise DataError(path, "not UTF-8 text", "re-download this trajectory") from None
-    except ValueError as exc:
-        raise DataError(path, f"not valid JSON, truncated? ({exc})", "re-download this trajectory") from None
-    try:
-        return _trial_from_json(data, split, task)
-    except (ValueError, KeyError, TypeError, IndexError) as exc:
-        problem = f"missing key {exc}" if isinstance(exc, KeyError) else str(exc)
-        raise DataError(path, problem, "re-download this trajectory or fix the file") from None
+        return math.isfinite(float(text))
+    except ValueError:
+        return False
+
+
+def trial_problems(data: Any) -> list[str]:
+    """Every problem of a parsed traj_data.json that hplan would trip on, each with its key path."""
+    if not isinstance(data, dict):
+        return [f"the file must hold a JSON object, got {_show(data)}"]
+    c = _Checker()
+    task_type = c.field(data, "", "task_type", str)
+    if task_type is not None and task_type not in TASK_TYPES:
+        c.problems.append(f"unknown task_type {task_type!r}")
+    pddl = c.field(data, "", "pddl_params", dict)
+    if pddl is not None:
+        for key in PDDL_KEYS[:-1]:
+            if c.field(pddl, "pddl_params", key, str):
+                c.object_type(pddl[key], f"pddl_params.{key}")
+        c.field(pddl, "pddl_params", "object_sliced", bool)
+    plan = c.field(data, "", "plan", dict)
+    if plan is not None:
+        _check_plan(c, plan)
+    scene = c.field(data, "", "scene", dict)
+    if scene is not None:
+        _check_scene(c, scene)
+    turk = c.field(data, "", "turk_annotations", dict)
+    if turk is not None:
+        anns = c.items(turk, "turk_annotations", "anns", dict)
+        if "anns" in turk and not turk["anns"]:
+            c.problems.append("turk_annotations.anns is empty")
+        for where, ann in anns:
+            c.field(ann, where, "task_desc", str)
+            c.items(ann, where, "high_descs", str)
+    return c.problems
+
+
+def _check_plan(c: _Checker, plan: dict) -> None:
+    if "low_actions" in plan and plan["low_actions"] == []:
+        c.problems.append("plan.low_actions is empty (the expert's plan has no step)")
+    for where, step in c.items(plan, "plan", "low_actions", dict):
+        api = c.field(step, where, "api_action", dict)
+        action = None if api is None else c.field(api, f"{where}.api_action", "action", str)
+        if action in INTERACTIONS:
+            key = "receptacleObjectId" if action == "PutObject" else "objectId"
+            c.object_id_field(api, f"{where}.api_action", key)
+    for where, high in c.items(plan, "plan", "high_pddl", dict):
+        action = c.field(high, where, "planner_action", dict)
+        if action is None or c.field(action, f"{where}.planner_action", "action", str) != "PickupObject":
+            continue
+        c.object_id_field(action, f"{where}.planner_action", "objectId")
+        source = action.get("coordinateReceptacleObjectId")
+        if source and not (isinstance(source, list) and isinstance(source[0], str)):
+            c.problems.append(
+                f"{where}.planner_action.coordinateReceptacleObjectId must be a list [<type>, ...], got {_show(source)}"
+            )
+
+
+def _check_scene(c: _Checker, scene: dict) -> None:
+    floor_plan = c.field(scene, "scene", "floor_plan", str)
+    if floor_plan is not None and not re.fullmatch(r"FloorPlan\d+", floor_plan):
+        c.problems.append(f"scene.floor_plan must be FloorPlan<n>, got {floor_plan!r}")
+    for where, pose in c.items(scene, "scene", "object_poses", dict):
+        name = c.field(pose, where, "objectName", str)
+        if name is not None:
+            c.object_type(name.split("_")[0], f"{where}.objectName")
+        position = c.field(pose, where, "position", dict)
+        for axis in "xyz" if position is not None else "":
+            c.field(position, f"{where}.position", axis, float)
+    init = c.field(scene, "scene", "init_action", dict)
+    for axis in "xz" if init is not None else "":
+        c.field(init, "scene.init_action", axis, float)
+    for where, toggle in c.items(scene, "scene", "object_toggles", dict, optional=True):
+        c.field(toggle, where, "objectType", str)
+        c.field(toggle, where, "isOn", bool)
+    c.field(scene, "scene", "dirty_and_empty", bool, optional=True)
+
+
+def parse_trial(path: Path, split: str, task: str, max_file_mb: float = MAX_FILE_MB) -> Trial:
+    """Read and validate one traj_data.json; its first problem raises DataError naming the file and key."""
+    data = read_json(path, max_file_mb, "the trajectory file", REDOWNLOAD)
+    problems = trial_problems(data)
+    if problems:
+        more = f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""
+        raise DataError(path, problems[0] + more)
+    return _trial_from_json(data, split, task)
 
 
 def _trial_from_json(data: dict, split: str, task: str) -> Trial:
-    _require(data, ("task_type", "pddl_params", "plan", "scene", "turk_annotations"), "")
-    if data["task_type"] not in TASK_TYPES:
-        raise ValueError(f"unknown task_type {data['task_type']!r}")
-    pddl = data["pddl_params"]
-    _require(pddl, PDDL_KEYS, "pddl_params.")
-    for key in PDDL_KEYS[:-1]:
-        if pddl[key]:
-            _check_type(pddl[key], f"pddl_params.{key}")
-    plan, scene = data["plan"], data["scene"]
-    _require(plan, ("low_actions", "high_pddl"), "plan.")
-    _require(scene, ("floor_plan", "object_poses", "init_action"), "scene.")
-    anns = data["turk_annotations"]["anns"]
-    annotations = tuple((a["task_desc"], tuple(a["high_descs"])) for a in anns)
+    """The Trial of a trajectory that `trial_problems` passed."""
+    pddl, plan, scene = data["pddl_params"], data["plan"], data["scene"]
+    annotations = tuple((a["task_desc"], tuple(a["high_descs"])) for a in data["turk_annotations"]["anns"])
     expert = expert_rollout(plan["low_actions"])
     mentioned = sorted({s.instance for s in expert if s.instance})
-    for object_id in mentioned:
-        _check_type(type_of_id(object_id), "plan.low_actions")
     poses = []
     for p in scene["object_poses"]:
         obj_type = p["objectName"].split("_")[0]
-        _check_type(obj_type, "scene.object_poses")
         pos = p["position"]
         poses.append(Pose(_object_id(obj_type, pos), obj_type, pos["x"], pos["y"], pos["z"]))
     sources: dict[str, str] = {}  # the first pickup of an instance tells where it starts
@@ -202,8 +393,8 @@ def _trial_from_json(data: dict, split: str, task: str) -> Trial:
         agent_x=float(init["x"]),
         agent_z=float(init["z"]),
         poses=tuple(poses),
-        object_toggles=tuple((t["objectType"], bool(t["isOn"])) for t in scene.get("object_toggles", [])),
-        dirty_and_empty=bool(scene.get("dirty_and_empty", False)),
+        object_toggles=tuple((t["objectType"], t["isOn"]) for t in scene.get("object_toggles", [])),
+        dirty_and_empty=scene.get("dirty_and_empty", False),
         pickup_sources=tuple(sources.items()),
         mentioned_ids=tuple(mentioned),
         starts_in=_quirk_placements(data["task_type"], pddl, expert, poses),
@@ -255,14 +446,14 @@ def _object_id(obj_type: str, pos: dict) -> str:
 # --- the index ------------------------------------------------------------------------------------
 
 
-def _stamp(root: Path, split_file: str, split: str, tasks: list[str]) -> list[list]:
-    """Sizes and mtimes of every source file of the split: the index is valid while these hold."""
+def _stamp(root: Path, split_file: str, split: str, tasks: list[str], max_file_mb: float) -> list[list]:
+    """Sizes and mtimes of every source file of the split: the index is valid while these hold. Each must be
+    a regular file within the cap (checked here, before the index could stand in for it)."""
     out = []
-    for path in [root / split_file] + [trial_path(root, split, t) for t in tasks]:
-        try:
-            st = path.stat()
-        except FileNotFoundError:
-            raise DataError(path, "the trajectory file is missing", "re-download ALFRED's json_2.1.0") from None
+    sources = [(root / split_file, "the split file", SPLIT_FIX)]
+    sources += [(trial_path(root, split, t), "the trajectory file", REDOWNLOAD) for t in tasks]
+    for path, what, fix in sources:
+        st = stat_data_file(path, max_file_mb, what, fix)
         out.append([str(path), st.st_size, st.st_mtime_ns])
     return out
 
@@ -297,18 +488,21 @@ def _trial_from_index(d: dict) -> Trial:
     )
 
 
-def load_trials(root: Path, split_file: str, split: str, cache_dir: Path) -> dict[str, Trial]:
+def load_trials(
+    root: Path, split_file: str, split: str, cache_dir: Path, max_file_mb: float = MAX_FILE_MB
+) -> dict[str, Trial]:
     """Every trial of `split` by task path, from the index when it is still valid."""
-    tasks = sorted({task for task, _ in split_entries(root, split_file, split)})
-    stamp = _stamp(root, split_file, split, tasks)
+    tasks = sorted({task for task, _ in split_entries(root, split_file, split, max_file_mb)})
+    stamp = _stamp(root, split_file, split, tasks, max_file_mb)
     index = _index_path(cache_dir, root, split)
     try:
-        cached = json.loads(index.read_text())
+        # the index holds less than its sources: that bounds what a damaged or swapped one may make us read
+        cached = read_json(index, sum(size for _, size, _ in stamp) / 2**20, "the index", "")
         if cached.get("version") == INDEX_VERSION and cached.get("stamp") == stamp:
             return {d["task"]: _trial_from_index(d) for d in cached["trials"]}
-    except (OSError, ValueError, KeyError, TypeError):
+    except (HplanError, AttributeError, KeyError, TypeError):
         pass  # absent, stale or corrupt: rebuild it below
-    trials = {t: parse_trial(trial_path(root, split, t), split, t) for t in tasks}
+    trials = {t: parse_trial(trial_path(root, split, t), split, t, max_file_mb) for t in tasks}
     payload = {"version": INDEX_VERSION, "stamp": stamp, "trials": [asdict(t) for t in trials.values()]}
     _write_index(index, payload)
     return trials
@@ -318,44 +512,94 @@ def _write_index(path: Path, payload: dict) -> None:
     """Atomic write, so a stopped build never leaves a half index behind."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(payload, separators=(",", ":")))
+    tmp.write_text(json.dumps(payload, separators=(",", ":"), allow_nan=False))
     os.replace(tmp, path)
 
 
-def load_episodes(root: Path, split_file: str, split: str, cache_dir: Path) -> list[Episode]:
+def load_episodes(
+    root: Path, split_file: str, split: str, cache_dir: Path, max_file_mb: float = MAX_FILE_MB
+) -> list[Episode]:
     """The episodes of `split` in the split file's order."""
-    trials = load_trials(root, split_file, split, cache_dir)
+    trials = load_trials(root, split_file, split, cache_dir, max_file_mb)
     episodes = []
-    for task, repeat_idx in split_entries(root, split_file, split):
+    for task, repeat_idx in split_entries(root, split_file, split, max_file_mb):
         trial = trials[task]
-        if not 0 <= repeat_idx < len(trial.annotations):
-            path = trial_path(root, split, task)
-            raise DataError(
-                path,
-                f"the split file names repeat_idx {repeat_idx} but the file has {len(trial.annotations)} annotations",
-            )
+        if repeat_idx >= len(trial.annotations):
+            raise _repeat_error(root, split, task, repeat_idx, trial)
         episodes.append(Episode(trial, repeat_idx))
     return episodes
 
 
-def check_split(root: Path, split_file: str, split: str) -> Iterator[DataError]:
-    """Every problem of every file of `split`, one after another (does not stop at the first)."""
-    entries = split_entries(root, split_file, split)
+def config_episodes(data: Any, split: str) -> list[Episode]:
+    """The episodes of `split` as a config's data.* settings say (root, split file, index cache, size cap)."""
+    return load_episodes(Path(data.root), data.split_file, split, Path(data.cache_dir), data.max_file_mb)
+
+
+def _repeat_error(root: Path, split: str, task: str, repeat_idx: int, trial: Trial) -> DataError:
+    return DataError(
+        trial_path(root, split, task),
+        f"the split file names repeat_idx {repeat_idx} but the file has {len(trial.annotations)} annotations",
+    )
+
+
+# --- hplan data check -----------------------------------------------------------------------------
+
+LAYOUT_FIX = "re-download ALFRED's layouts/"
+
+
+def check_split(root: Path, split_file: str, split: str, max_file_mb: float = MAX_FILE_MB) -> Iterator[DataError]:
+    """Every problem of every file of `split`, each with its file and key, one after another (never stopping
+    at the first): the split's entries, each trajectory, and the layouts of its scenes."""
+    try:
+        entries = split_entries(root, split_file, split, max_file_mb)
+    except DataError as err:  # an empty split or a malformed entry: nothing more to check here
+        yield err
+        return
     repeats: dict[str, list[int]] = {}
     for task, repeat_idx in entries:
         repeats.setdefault(task, []).append(repeat_idx)
+    floor_plans = set()
     for task in sorted(repeats):
         path = trial_path(root, split, task)
         try:
-            trial = parse_trial(path, split, task)
+            data = read_json(path, max_file_mb, "the trajectory file", REDOWNLOAD)
         except DataError as err:
             yield err
             continue
-        bad = [r for r in repeats[task] if not 0 <= r < len(trial.annotations)]
+        problems = trial_problems(data)
+        yield from (DataError(path, p, REDOWNLOAD) for p in problems)
+        if problems:
+            continue
+        trial = _trial_from_json(data, split, task)
+        bad = [r for r in repeats[task] if r >= len(trial.annotations)]
         if bad:
-            yield DataError(
-                path, f"the split file names repeat_idx {bad[0]} but the file has {len(trial.annotations)} annotations"
-            )
-        layout = root / "layouts" / f"{trial.scene.floor_plan}-objects.json"
-        if not layout.is_file():
-            yield DataError(layout, "the scene layout is missing", "re-download ALFRED's layouts/")
+            yield _repeat_error(root, split, task, bad[0], trial)
+        floor_plans.add(trial.scene.floor_plan)
+    for floor_plan in sorted(floor_plans):
+        yield from layout_problems(root, floor_plan, max_file_mb)
+
+
+def layout_problems(root: Path, floor_plan: str, max_file_mb: float = MAX_FILE_MB) -> list[DataError]:
+    """The problems of a scene's two layout files: `-objects.json`, the types present, and
+    `-openable.json`, receptacle objectId -> the (x, z) to interact from, then rotation and horizon."""
+    out = []
+    for name in ("objects", "openable"):
+        path = root / "layouts" / f"{floor_plan}-{name}.json"
+        try:
+            data = read_json(path, max_file_mb, "the scene layout", LAYOUT_FIX)
+        except DataError as err:
+            out.append(err)
+            continue
+        c = _Checker()
+        if name == "objects" and c.value(data, "the file", list) is not None:
+            for i, object_type in enumerate(data):
+                c.value(object_type, f"[{i}]", str)
+        if name == "openable" and c.value(data, "the file", dict) is not None:
+            for rid, pose in data.items():
+                c.object_id(rid, rid)
+                if c.value(pose, rid, list) is not None and len(pose) < 2:
+                    c.problems.append(f"{rid} must list at least x and z, got {_show(pose)}")
+                for i, v in enumerate(pose[:2] if isinstance(pose, list) else []):
+                    c.value(v, f"{rid}[{i}]", float)
+        out += [DataError(path, p, LAYOUT_FIX) for p in c.problems]
+    return out

@@ -3,7 +3,8 @@
 Per episode: (s, ts) from the final state, L = the expert's low-level length, t = the steps the agent
 executed (failed ones count, Stop does not). spl = success·min(1, L/t), gc_spl = (s/ts)·min(1, L/t);
 PLWSR = Σ spl·L / Σ L and PLWGC = Σ gc_spl·L / Σ L. ALFRED has no guard for t = 0; hplan takes t as at
-least 1 there (an episode that did nothing and succeeded keeps its full weight).
+least 1 there (an episode that did nothing and succeeded keeps its full weight). A rate over nothing (no
+episodes, or no expert steps to weigh by) is undefined: null in metrics.json, never NaN, which is not JSON.
 """
 
 from __future__ import annotations
@@ -30,14 +31,18 @@ class EpisodeScore:
         return min(1.0, self.expert_len / max(self.steps, 1))
 
 
-def _summary(df: pd.DataFrame) -> dict[str, float | int]:
+def _ratio(num: float, den: float) -> float | None:
+    return float(num / den) if den else None
+
+
+def _summary(df: pd.DataFrame) -> dict[str, float | int | None]:
     weight = df["L"].sum()
     return {
         "episodes": int(len(df)),
-        "SR": float(df["success"].mean()),
-        "GC": float(df["s"].sum() / df["ts"].sum()),
-        "PLWSR": float((df["success"] * df["pw"] * df["L"]).sum() / weight),
-        "PLWGC": float((df["s"] / df["ts"] * df["pw"] * df["L"]).sum() / weight),
+        "SR": _ratio(df["success"].sum(), len(df)),
+        "GC": _ratio(df["s"].sum(), df["ts"].sum()),
+        "PLWSR": _ratio((df["success"] * df["pw"] * df["L"]).sum(), weight),
+        "PLWGC": _ratio((df["s"] / df["ts"] * df["pw"] * df["L"]).sum(), weight),
     }
 
 
@@ -56,9 +61,7 @@ def frame(scores: list[EpisodeScore]) -> pd.DataFrame:
 
 
 def summarize(scores: list[EpisodeScore]) -> dict:
-    """Overall and per-task-type metrics, as fractions in [0, 1]."""
-    if not scores:
-        raise ValueError("no episodes to score")
+    """Overall and per-task-type metrics, as fractions in [0, 1] (None where undefined: no episodes)."""
     df = frame(scores)
     return {
         "overall": _summary(df),

@@ -21,13 +21,13 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from hplan.alfred.dataset import Episode, load_episodes
+from hplan.alfred.dataset import Episode, config_episodes
 from hplan.alfred.goals import goal_conditions
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import STOP, Subgoal
 from hplan.artifacts import JsonlLog, header, read_jsonl, run_folder, write_json, write_jsonl
-from hplan.config import ExecutorConfig
+from hplan.config import ExecutorConfig, check_at_most
 from hplan.errors import Interrupted, UsageError
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
 from hplan.llm.client import Meter, Models, describe
@@ -63,7 +63,7 @@ def _node(cfg: DictConfig, *keys: str) -> DictConfig:
 
 
 def episodes(cfg: DictConfig, split: str) -> list[Episode]:
-    return load_episodes(Path(cfg.data.root), cfg.data.split_file, split, Path(cfg.data.cache_dir))
+    return config_episodes(cfg.data, split)
 
 
 # --- pool -------------------------------------------------------------------------------------------
@@ -73,11 +73,11 @@ def make_pool(cfg: DictConfig) -> Path:
     """The ground-truth pool, written once per pool config (an existing one of the same config is reused)."""
     path = Path(cfg.pool.path)
     head = header("pool", _node(cfg, "pool.per_type", "pool.seed", "executor", "data.split_file"))
+    chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)  # refused before anything is written
     log = JsonlLog(path, head)
     if not log.records:
-        train = episodes(cfg, "train")
         executor = ExecutorConfig(**cfg.executor)
-        for e in choose(train, cfg.pool.per_type, cfg.pool.seed):
+        for e in chosen:
             log.append(sample_record(e, Path(cfg.data.root), executor))
     return path
 
@@ -291,7 +291,10 @@ def eval_dir(cfg: DictConfig, split: str) -> Path:
 
 def eval_episodes(cfg: DictConfig, split: str) -> list[Episode]:
     """The episodes of `split` this run owns: the first eval.limit, then every num_shards-th from shard."""
-    return episodes(cfg, split)[: cfg.eval.limit][cfg.eval.shard :: cfg.eval.num_shards]
+    first = episodes(cfg, split)[: cfg.eval.limit]
+    n = cfg.eval.num_shards
+    check_at_most("eval.num_shards", n, len(first), f"no more shards than the {len(first)} episodes of {split}")
+    return first[cfg.eval.shard :: n]
 
 
 def eval_header(cfg: DictConfig, split: str) -> dict[str, Any]:
