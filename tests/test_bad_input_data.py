@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from hplan import cli
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.cli import app
 
@@ -67,11 +68,11 @@ def hplan(root: Path, tmp_path: Path, *args: str):
 
 
 def one_line(result, code: int, *words: str) -> str:
-    """The output of a command that failed with `code` and one line holding `words`; nothing was written."""
-    out = result.output
-    assert result.exit_code == code, out
-    assert "Traceback" not in out and len(out.strip().splitlines()) == 1, out
-    assert all(w in out for w in words), (words, out)
+    """The error line of a command that failed with `code`: one line, holding `words`, no traceback."""
+    out = result.stderr  # the error line; stdout may hold the progress bar of what ran before it
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output and len(out.strip().splitlines()) == 1, result.output
+    assert all(w in out for w in words), (words, result.output)
     return out
 
 
@@ -273,3 +274,39 @@ def test_a_malformed_split_entry_names_its_index(root, tmp_path):
     split_file.write_text(json.dumps(splits))
     replay_refuses(root, tmp_path, "valid_seen", str(split_file), "valid_seen[1] must be")
     check_lists(root, tmp_path, "valid_seen", "valid_seen[1] must be")
+
+
+def _layout_of(root: Path, split: str) -> Path:
+    scene = json.loads(traj(root, split).read_text())["scene"]["floor_plan"]
+    return root / "layouts" / f"{scene}-openable.json"
+
+
+def test_a_non_finite_layout_pose_is_named_by_replay_and_check(root, tmp_path):
+    layout = _layout_of(root, "valid_seen")
+    poses = json.loads(layout.read_text())
+    rid = sorted(poses)[0]
+    poses[rid][1] = math.inf
+    layout.write_text(json.dumps(poses))
+    replay_refuses(root, tmp_path, "valid_seen", str(layout), f"{rid}[1] must be a finite number, got Infinity")
+    check_lists(root, tmp_path, "valid_seen", str(layout), f"{rid}[1]")
+
+
+def test_a_fifo_in_place_of_a_layout_does_not_hang(root, tmp_path):
+    layout = _layout_of(root, "valid_unseen")
+    layout.unlink()
+    os.mkfifo(layout)
+    done = _subprocess_replay(root, tmp_path, "valid_unseen")
+    assert done.returncode == 2 and "is a FIFO, not a regular file" in done.stderr and str(layout) in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_a_permission_error_elsewhere_is_not_called_a_write_error(root, tmp_path, monkeypatch):
+    """Whatever raises it (an input or an output), the last-resort handler names the file, not a fix that
+    assumes it was being written."""
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", "/somewhere/pool.jsonl")
+
+    monkeypatch.setattr(cli, "read_split_file", denied)
+    out = one_line(hplan(root, tmp_path, "data", "check"), 2, "cannot access /somewhere/pool.jsonl (permission denied)")
+    assert "cannot write" not in out

@@ -26,10 +26,10 @@ def hplan(*args: str):
 
 
 def refused(result, *words: str) -> str:
-    out = result.output
-    assert result.exit_code == 2, out
-    assert "Traceback" not in out and len(out.strip().splitlines()) == 1, out
-    assert all(w in out for w in words), (words, out)
+    out = result.stderr  # the error line; stdout may hold the progress bar of what ran before it
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and len(out.strip().splitlines()) == 1, result.output
+    assert all(w in out for w in words), (words, result.output)
     return out
 
 

@@ -45,7 +45,13 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
                 errors.print(f"resume with: {shlex.join(['hplan', *sys.argv[1:]])}", highlight=False, soft_wrap=True)
             raise typer.Exit(exc.exit_code) from None
         except PermissionError as exc:
-            errors.print(f"[bold red]error:[/] cannot write {exc.filename}: choose a writable place (runs_dir=...)")
+            # reading or writing: the data layer names unreadable inputs itself, so this is mostly an output
+            errors.print(
+                f"[bold red]error:[/] cannot access {exc.filename} (permission denied): fix its permissions or "
+                "choose another place (runs_dir=..., data.root=...)",
+                highlight=False,
+                soft_wrap=True,
+            )
             raise typer.Exit(2) from None
 
     return wrapper

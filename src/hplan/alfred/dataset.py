@@ -580,15 +580,32 @@ def check_split(root: Path, split_file: str, split: str, max_file_mb: float = MA
 
 
 def layout_problems(root: Path, floor_plan: str, max_file_mb: float = MAX_FILE_MB) -> list[DataError]:
-    """The problems of a scene's two layout files: `-objects.json`, the types present, and
-    `-openable.json`, receptacle objectId -> the (x, z) to interact from, then rotation and horizon."""
-    out = []
+    """Every problem of a scene's two layout files, each with its file and key."""
+    return _layout_files(root, floor_plan, max_file_mb)[0]
+
+
+def read_layout(
+    root: Path, floor_plan: str, max_file_mb: float = MAX_FILE_MB
+) -> tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]:
+    """A scene's layout: the types present and each receptacle with the (x, z) to interact from; the first
+    problem raises its DataError."""
+    problems, (types, poses) = _layout_files(root, floor_plan, max_file_mb)
+    if problems:
+        raise problems[0]
+    return tuple(types), tuple((rid, float(p[0]), float(p[1])) for rid, p in sorted(poses.items()))
+
+
+def _layout_files(root: Path, floor_plan: str, max_file_mb: float) -> tuple[list[DataError], tuple[Any, Any]]:
+    """The problems of `-objects.json` (the types present) and `-openable.json` (receptacle objectId -> x, z,
+    rotation, horizon to interact from), and their contents."""
+    problems, contents = [], []
     for name in ("objects", "openable"):
         path = root / "layouts" / f"{floor_plan}-{name}.json"
         try:
             data = read_json(path, max_file_mb, "the scene layout", LAYOUT_FIX)
         except DataError as err:
-            out.append(err)
+            problems.append(err)
+            contents.append(None)
             continue
         c = _Checker()
         if name == "objects" and c.value(data, "the file", list) is not None:
@@ -601,5 +618,6 @@ def layout_problems(root: Path, floor_plan: str, max_file_mb: float = MAX_FILE_M
                     c.problems.append(f"{rid} must list at least x and z, got {_show(pose)}")
                 for i, v in enumerate(pose[:2] if isinstance(pose, list) else []):
                     c.value(v, f"{rid}[{i}]", float)
-        out += [DataError(path, p, LAYOUT_FIX) for p in c.problems]
-    return out
+        problems += [DataError(path, p, LAYOUT_FIX) for p in c.problems]
+        contents.append(data)
+    return problems, (contents[0], contents[1])

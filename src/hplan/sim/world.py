@@ -8,13 +8,12 @@ so an apple in a bowl on a counter is on the counter too.
 from __future__ import annotations
 
 import copy
-import json
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
-from hplan.alfred.dataset import SceneSpec
+from hplan.alfred.dataset import SceneSpec, read_layout
 from hplan.alfred.vocab import (
     MOVABLE_RECEPTACLES,
     OPENABLE,
@@ -25,7 +24,6 @@ from hplan.alfred.vocab import (
     accepts,
     type_of_id,
 )
-from hplan.errors import DataError
 
 # An object whose pose lies this close (metres) to an openable receptacle's position is inside it; others
 # go on the nearest compatible open surface. Measured on the valid splits against the expert's recorded
@@ -132,17 +130,7 @@ class World:
 @lru_cache(maxsize=256)
 def _layout(root: str, floor_plan: str) -> tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]:
     """(types present, receptacle instances with their interaction pose) of a scene; read once per scene."""
-    base = Path(root) / "layouts"
-    path = base / f"{floor_plan}-objects.json"
-    try:
-        types = tuple(json.loads(path.read_text()))
-        path = base / f"{floor_plan}-openable.json"
-        poses = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(path, "the scene layout is missing", "re-download ALFRED's layouts/") from None
-    except ValueError as exc:
-        raise DataError(path, f"not valid JSON ({exc})", "re-download ALFRED's layouts/") from None
-    return types, tuple((rid, float(p[0]), float(p[1])) for rid, p in sorted(poses.items()))
+    return read_layout(Path(root), floor_plan)
 
 
 def _coords(object_id: str) -> tuple[float, float, float]:
