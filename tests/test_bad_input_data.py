@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 from typer.testing import CliRunner
 
 from hplan import cli
@@ -310,3 +311,17 @@ def test_a_permission_error_elsewhere_is_not_called_a_write_error(root, tmp_path
     monkeypatch.setattr(cli, "read_split_file", denied)
     out = one_line(hplan(root, tmp_path, "data", "check"), 2, "cannot access /somewhere/pool.jsonl (permission denied)")
     assert "cannot write" not in out
+
+
+def test_json_writers_refuse_nan_rather_than_write_invalid_json(tmp_path):
+    from hplan.artifacts import dumps, write_json
+    from hplan.config import compose, config_hash
+
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        write_json(tmp_path / "metrics.json", {"overall": {"SR": math.nan}})
+    assert not (tmp_path / "metrics.json").exists()
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        dumps({"kind": "episode", "x": math.inf})
+    cfg = compose([])
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        config_hash(OmegaConf.merge(cfg, {"executor": {"grid": math.nan}}))

@@ -42,7 +42,7 @@ def request_key(request: Request) -> str:
         "max_tokens": request.max_tokens,
         "stop": list(request.stop),
     }
-    canonical = json.dumps(payload, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    canonical = json.dumps(payload, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
@@ -89,7 +89,7 @@ class ResponseCache:
                 (
                     request_key(request),
                     request.model,
-                    json.dumps(completion.texts, ensure_ascii=False),
+                    json.dumps(completion.texts, ensure_ascii=False, allow_nan=False),
                     completion.prompt_tokens,
                     completion.completion_tokens,
                     completion.cost_usd,
