@@ -64,3 +64,48 @@ def mini_root(alfred_root: Path, dest: Path, tasks: list[str], split: str = "val
     (dest / "splits" / "oct21.json").write_text(json.dumps({split: entries, "empty": []}))
     shutil.copytree(alfred_root / "layouts", dest / "layouts")
     return dest
+
+
+@pytest.fixture(scope="session")
+def base(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
+    """Overrides for a small, isolated pipeline (its own pool, caches and runs): the pool, a collection on
+    14 pool tasks (two of each type) and their relabeling, made once for the session."""
+    from hplan.stages import pipeline
+
+    work = tmp_path_factory.mktemp("pipeline")
+    overrides = [
+        f"data.root={alfred_root}",
+        f"data.cache_dir={cache_dir}",
+        f"runs_dir={work / 'runs'}",
+        f"pool.path={work / 'gt.jsonl'}",
+        f"relabel.path={work / 'hind.jsonl'}",
+        f"llm.cache_path={work / 'llm.sqlite'}",
+        f"encoder.cache_dir={cache_dir / 'encoders'}",
+        "collect.limit=14",
+    ]
+    cfg = compose(overrides)
+    pipeline.make_pool(cfg)
+    pipeline.collect(cfg)
+    pipeline.relabel(cfg)
+    return overrides
+
+
+@pytest.fixture
+def prompts(monkeypatch) -> list:
+    """Every prompt the planner sends while the test runs."""
+    from hplan.llm.client import LLM
+
+    seen: list = []
+    original = LLM.ask
+
+    async def spy(self, prompt, meter):
+        seen.append(prompt)
+        return await original(self, prompt, meter)
+
+    monkeypatch.setattr(LLM, "ask", spy)
+    return seen
+
+
+def records(path: Path) -> list[dict]:
+    """The records of a JSONL artifact, its header left out."""
+    return [r for r in (json.loads(x) for x in path.read_text().splitlines()) if r.get("kind") != "header"]

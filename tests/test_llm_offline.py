@@ -15,6 +15,7 @@ from hplan.llm.cache import ResponseCache
 from hplan.llm.offline import OfflineBackend
 from hplan.llm.prompt import Prompt, Sample, Step, parse_action, parse_pddl, parse_value
 from hplan.llm.server import LoopbackServer
+from hplan.planner.examples import gt_critic_samples
 from hplan.pool import as_sample
 from hplan.retrieval import load_encoder
 from hplan.sim.executor import start_episode
@@ -42,7 +43,7 @@ def greedy_rollout(backend: OfflineBackend, episode, examples, cfg, knowledge: P
     steps: tuple[Step, ...] = ()
     for _ in range(30):
         query = Sample(episode.task_desc, tuple(ex.seen_types()), knowledge, steps)
-        action = parse_action(backend.learner.answer(Prompt("actor", tuple(examples), query))[0])
+        action = parse_action(backend.learner.answer(Prompt("actor", tuple(examples), query)))
         steps = (*steps, Step(action, ex.step(action).message))
         if ex.done:
             break
@@ -75,7 +76,7 @@ def test_changing_the_examples_changes_the_answer(encoder, pool):
         examples = tuple(as_sample(r) for r in pool if r["task_type"] == task_type and not r["pddl"]["object_sliced"])[
             :2
         ]
-        by_type[task_type] = parse_action(backend.learner.answer(Prompt("actor", examples, query))[0])
+        by_type[task_type] = parse_action(backend.learner.answer(Prompt("actor", examples, query)))
     assert by_type["pick_cool_then_place_in_recep"].target == "Fridge"
     assert by_type["pick_heat_then_place_in_recep"].target == "Microwave"
 
@@ -100,7 +101,7 @@ def test_adapter_grounds_the_papers_ambiguous_instruction(encoder):
         ),
     )
     query = Sample("Put a chilled potato on the small black table", ("Potato", "SideTable", "DiningTable", "Fridge"))
-    pred = parse_pddl(backend.learner.answer(Prompt("adapter", examples, query))[0])
+    pred = parse_pddl(backend.learner.answer(Prompt("adapter", examples, query)))
     assert (pred.object_target, pred.parent_target, pred.object_state) == ("Potato", "SideTable", "cool")
     assert not pred.object_sliced and not pred.two_object
 
@@ -116,14 +117,14 @@ def test_offline_and_litellm_over_http_parse_identically(encoder, pool, tmp_path
         prompts += [
             Prompt("adapter", examples, Sample(s.task, s.seen)),
             Prompt("actor", examples, query, tags=("gt",)),
-            Prompt("critic", tuple(e for e in examples), query),
+            Prompt("critic", tuple(c for e in examples for c in gt_critic_samples(e)), query),
         ]
     cache = ResponseCache(tmp_path / "offline.sqlite")
     offline = OfflineBackend(encoder, cache)
     parse = {"adapter": parse_pddl, "actor": parse_action, "critic": parse_value}
 
     def request(model, p):
-        return Request(model, p.messages(), max_tokens=64, prompt=p)
+        return Request(model, p.messages(), max_tokens=64)
 
     direct = [parse[p.role](offline.complete(request("offline", p)).texts[0]) for p in prompts]
     with LoopbackServer(answers=cache.answers()) as server:

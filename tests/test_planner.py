@@ -3,55 +3,15 @@ the ablations' prompts, the oracle, greedy beam search, resume."""
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 
 import pytest
+from conftest import records
 
 from hplan.config import compose
-from hplan.llm.client import LLM
 from hplan.stages import pipeline
 from hplan.stages.replay import run_replay
-
-
-@pytest.fixture(scope="module")
-def base(alfred_root, cache_dir, tmp_path_factory):
-    """Overrides for a small, isolated pipeline (its own pool, caches and runs)."""
-    work = tmp_path_factory.mktemp("pipeline")
-    overrides = [
-        f"data.root={alfred_root}",
-        f"data.cache_dir={cache_dir}",
-        f"runs_dir={work / 'runs'}",
-        f"pool.path={work / 'gt.jsonl'}",
-        f"relabel.path={work / 'hind.jsonl'}",
-        f"llm.cache_path={work / 'llm.sqlite'}",
-        f"encoder.cache_dir={cache_dir / 'encoders'}",
-        "collect.limit=14",
-    ]
-    cfg = compose(overrides)
-    pipeline.make_pool(cfg)
-    pipeline.collect(cfg)
-    pipeline.relabel(cfg)
-    return overrides
-
-
-@pytest.fixture
-def prompts(monkeypatch):
-    """Every prompt the planner sends, with the rendered messages."""
-    seen: list = []
-    original = LLM.ask
-
-    async def spy(self, prompt, n, meter):
-        seen.append(prompt)
-        return await original(self, prompt, n, meter)
-
-    monkeypatch.setattr(LLM, "ask", spy)
-    return seen
-
-
-def records(path: Path) -> list[dict]:
-    return [json.loads(x) for x in path.read_text().splitlines()][1:]
 
 
 def test_pool_has_twenty_per_task_type(base):
@@ -131,7 +91,7 @@ def test_llm_generator_predicts_results_the_critic_sees(base, prompts):
     metrics = pipeline.evaluate(cfg, "valid_unseen")
     assert metrics["llm_calls"]["per_episode_mean"]["generator"] > 0
     generated = [p for p in prompts if p.role == "generator"]
-    assert generated and all(len(p.query.completion) == 1 for p in generated)
+    assert generated and all(p.query.proposal is not None for p in generated)
     critic = [p for p in prompts if p.role == "critic"]
     assert critic and all(p.query.steps for p in critic)
 

@@ -61,13 +61,11 @@ def sample_record(episode: Episode, root: Path, executor: ExecutorConfig) -> dic
 def as_sample(record: dict[str, Any], renamed: bool = False) -> Sample:
     """A pool record as an in-context example (hindsight samples use the renamed task)."""
     steps = tuple(Step(Subgoal.parse(s["subgoal"]), s["feedback"]) for s in record["steps"])
-    value = tuple(record["value"]) if record.get("value") else None
     return Sample(
         task=record["task_renamed"] if renamed else record["task_desc"],
         seen=tuple(record["seen"]),
         pddl=PddlArgs(**record["pddl"]),
         steps=steps,
-        value=value,  # type: ignore[arg-type]
-        think=record.get("think", ""),
+        critic=record.get("critic", ""),
         instructions=tuple(record.get("high_descs", ())),
     )

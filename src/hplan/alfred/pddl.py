@@ -49,8 +49,9 @@ class PddlArgs:
         return asdict(self)
 
     def render(self) -> str:
-        """The `Predict:` block of the appendix: one `key: value` line per argument."""
-        return "\n".join(f"{k}: {v}" for k, v in asdict(self).items())
+        """The `Predict:` block of the appendix: one `key: value` line per argument, in its order."""
+        values = asdict(self)
+        return "\n".join(f"{k}: {values[k]}" for k in PREDICT_ORDER)
 
     def knowledge(self) -> str:
         """The prediction in words, for the actors and the critic ("Your knowledge about this task is: ...")."""
@@ -68,7 +69,22 @@ class PddlArgs:
             parts.append(f"the destination is the {self.parent_target}")
         if self.toggle_target != NONE:
             parts.append(f"it must be examined under a {self.toggle_target} switched on")
-        return "; ".join(parts) + "." if parts else "nothing is known."
+        return "; ".join(parts) + "." if parts else NOTHING_KNOWN
+
+    @classmethod
+    def from_knowledge(cls, text: str) -> PddlArgs:
+        """The inverse of `knowledge`: a reader of a rendered prompt gets the arguments back from the words."""
+        values: dict[str, str | bool] = {}
+        for part in text.strip().removesuffix(".").split("; "):
+            for pattern, key in _KNOWLEDGE:
+                m = re.fullmatch(pattern, part)
+                if m:
+                    values[key] = m.group(1) if m.groups() else True
+                    if key == "object_target":
+                        values["two_object"] = part.startswith("the target object is two")
+        if "object_state" in values:
+            values["object_state"] = _STATE_OF_PAST[str(values["object_state"])]
+        return cls(**values)  # type: ignore[arg-type]
 
     def task_text(self) -> str:
         """φ(P): the task renamed from its arguments, e.g. "Pick up one cooled Potato and put it on the
@@ -105,3 +121,24 @@ class PddlArgs:
 
 
 _PAST = {"clean": "cleaned", "heat": "heated", "cool": "cooled"}
+_STATE_OF_PAST = {v: k for k, v in _PAST.items()}
+NOTHING_KNOWN = "nothing is known."
+# the appendix's order of the `Predict:` lines
+PREDICT_ORDER = (
+    "mrecep_target",
+    "object_sliced",
+    "object_target",
+    "parent_target",
+    "toggle_target",
+    "object_state",
+    "two_object",
+)
+# each phrase of `knowledge` and the argument it states
+_KNOWLEDGE = (
+    (r"the target object is (?:a|two) (\w+)", "object_target"),
+    (r"it must be sliced first", "object_sliced"),
+    (r"it must be (cleaned|heated|cooled)", "object_state"),
+    (r"it goes into a (\w+)", "mrecep_target"),
+    (r"the destination is the (\w+)", "parent_target"),
+    (r"it must be examined under a (\w+) switched on", "toggle_target"),
+)

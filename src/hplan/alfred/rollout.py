@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from hplan.alfred.vocab import ACTIONS, INTERACTIONS, type_of_id
@@ -35,6 +36,25 @@ class Subgoal:
 
 
 STOP = Subgoal("Stop", NIL)
+
+
+def belief(steps: Iterable[tuple[Subgoal, bool]]) -> tuple[str | None, tuple[str, ...]]:
+    """What is held and which receptacles are open after these (sub-goal, succeeded) steps, from the
+    feedback alone: what a planner (or a reader of its transcript) can know without seeing the world."""
+    held: str | None = None
+    open_: list[str] = []
+    for g, ok in steps:
+        if not ok:
+            continue
+        if g.action == "PickupObject":
+            held = g.target
+        elif g.action == "PutObject":
+            held = None
+        elif g.action == "OpenObject" and g.target not in open_:
+            open_.append(g.target)
+        elif g.action == "CloseObject" and g.target in open_:
+            open_.remove(g.target)
+    return held, tuple(open_)
 
 
 def expert_rollout(low_actions: list[dict]) -> list[Subgoal]:

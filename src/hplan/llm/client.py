@@ -15,15 +15,16 @@ from typing import Any
 
 from hplan.llm.backends import Backend, LiteLLMBackend, Request, UsageTotals, check_model
 from hplan.llm.cache import ResponseCache
+from hplan.llm.prompt import Prompt
 from hplan.retrieval import Encoder, LegalSpaceMapper, load_encoder
 
 MAX_TOKENS = {
     "adapter": 96,
     "actor": 24,
-    "critic": 48,
-    "think": 96,
+    "critic": 160,
+    "think": 160,
     "completion": 256,
-    "critic_relabel": 48,
+    "critic_relabel": 160,
     "plan": 256,
     "generator": 24,
 }
@@ -55,21 +56,20 @@ class LLM:
         self.description = description
         self.temperature = temperature
 
-    async def ask(self, prompt: Any, n: int, meter: Meter) -> list[str]:
+    async def ask(self, prompt: Prompt, meter: Meter) -> str:
+        """The reply to one rendered prompt (one sample: an Actor asked for n actions lists them in it)."""
         request = Request(
             self.model,
             prompt.messages(),
-            n=n,
             temperature=self.temperature,
-            max_tokens=MAX_TOKENS[prompt.role],
-            prompt=prompt,
+            max_tokens=MAX_TOKENS[prompt.role] * prompt.n,
         )
         completion = await self.backend.acomplete(request)
         meter.calls[prompt.role] += 1
         meter.prompt_tokens += completion.prompt_tokens
         meter.completion_tokens += completion.completion_tokens
         meter.cost_usd += completion.cost_usd
-        return completion.texts
+        return completion.texts[0]
 
 
 def describe(llm_cfg: Any) -> str:

@@ -1,8 +1,9 @@
 """The offline in-context backend (no LLM): a deterministic in-context learner that answers every role.
 
-It uses only what a prompt carries (the examples, the query, the ALFRED object vocabulary) and the
-sentence encoder; it has no task-type templates. Every action it proposes is an action of an in-context
-example, its objects substituted by grounding:
+It reads a request's rendered messages back into a prompt (`parse_messages`) and answers from that alone,
+so it can use only what the rendered prompt shows (the examples, the query, the ALFRED object vocabulary)
+and the sentence encoder; it has no task-type templates. Every action it proposes is an action of an
+in-context example, its objects substituted by grounding:
 
 - With knowledge (the Adapter's prediction in the transcript), an example's task objects map to the query's
   by role: the example's object_target becomes the query's, and so on.
@@ -12,8 +13,13 @@ example, its objects substituted by grounding:
   names and with the phrases the examples use for their own arguments ("coffee maker" near an example's
   CoffeeMachine), seen objects preferred.
 
+- The Critic values a rollout as its examples value theirs: how much further along the plan an example's
+  critic lists the query got than the example did, added to the example's a/b.
+- The relabeling roles align the incomplete rollout with the ground-truth rollout the prompt shows.
+
 So the pool, the hindsight samples and the ablations change its answers the way they would an LLM's. It
-answers in the text format an LLM would, and every caller parses its replies with the same parsers.
+answers in the text format an LLM would, one text per request (as a model at temperature 0: all n samples
+alike), and every caller parses its replies with the same parsers.
 """
 
 from __future__ import annotations
@@ -26,17 +32,27 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from hplan.alfred.pddl import NONE, PddlArgs
-from hplan.alfred.rollout import NIL, STOP, Subgoal
+from hplan.alfred.rollout import STOP, Subgoal, belief
 from hplan.alfred.vocab import MOVABLE_RECEPTACLES, OBJECT_TYPES, PICKUPABLE, RECEPTACLES, TOGGLEABLE, affords
 from hplan.errors import UsageError
 from hplan.llm.backends import Backend, Completion, Request, UsageTotals
 from hplan.llm.cache import ResponseCache
-from hplan.llm.prompt import Prompt, Sample, Step, value_line
+from hplan.llm.prompt import (
+    ParseError,
+    Prompt,
+    PromptFormatError,
+    Sample,
+    Step,
+    critic_plan,
+    critic_text,
+    parse_messages,
+    parse_value,
+)
 from hplan.retrieval import Encoder, type_phrase, unit_rows
 
 DESCRIPTION = "offline in-context backend (no LLM)"
 # Part of the model name its answers are cached under: bump it whenever the learner answers differently.
-VERSION = 2
+VERSION = 3
 MENTION_THRESHOLD = 0.55  # cosine similarity above which a phrase names an object type
 SEEN_BONUS = 0.05
 _STOP_WORDS = frozenset(
@@ -161,7 +177,7 @@ def _ngrams(text: str, longest: int = 3) -> list[tuple[int, int, str]]:
 
 
 class OfflineBackend(Backend):
-    """The learner behind the backend interface: answers a request from the structured prompt it carries."""
+    """The learner behind the backend interface: answers a request from its rendered messages alone."""
 
     description = DESCRIPTION
 
@@ -171,33 +187,37 @@ class OfflineBackend(Backend):
         self.totals = UsageTotals()
 
     async def _answer(self, request: Request) -> Completion:
-        if request.prompt is None:
-            raise UsageError("the offline backend answers hplan's structured prompts only (Request.prompt)")
+        try:
+            prompt = parse_messages(request.messages)
+        except (PromptFormatError, ValueError) as exc:
+            raise UsageError(f"the offline backend answers only prompts that hplan renders: {exc}") from None
         self.totals.calls += 1
-        return Completion(self.learner.answer(request.prompt, request.n), 0, 0, 0.0)
+        # a deterministic model: every sample of one request is the same text
+        return Completion([self.learner.answer(prompt)] * request.n, 0, 0, 0.0)
 
 
 class InContextLearner:
-    """Answers a structured `Prompt` with `n` texts, deterministically."""
+    """Answers a `Prompt` (as `parse_messages` reads it back from the rendering) with one text."""
 
     def __init__(self, encoder: Encoder):
         self.grounder = Grounder(encoder)
+        self._roles = {
+            "adapter": lambda p: self.adapt(p).render(),
+            "actor": lambda p: "\n".join(f"Act: {g}" for g in self.propose(p)[: p.n]),
+            "critic": self._critic,
+            "plan": lambda p: "\n".join(f"Act: {g}" for g in self.complete(p)),
+            "generator": lambda p: f">{self.imagine(p)}",
+            "think": lambda p: f"Think: {self.think(p)}",
+            "completion": lambda p: "\n".join(map(str, self.relabeled(p)[2])),
+            "critic_relabel": self._critic_relabel,
+        }
 
-    def answer(self, prompt: Prompt, n: int = 1) -> list[str]:
-        if prompt.role == "adapter":
-            return [self.adapt(prompt).render()] * n
-        if prompt.role == "actor":
-            proposals = self.propose(prompt)
-            return [f"Act: {g}" for g in (proposals + [proposals[-1]] * n)[:n]]
-        if prompt.role in ("critic", "critic_relabel"):
-            return [value_line(self.value(prompt))] * n
-        if prompt.role == "think":
-            return [f"Think: {self.think(prompt)}"] * n
-        if prompt.role == "generator":
-            return [f">{self.imagine(prompt)}"] * n
-        if prompt.role in ("completion", "plan"):
-            return ["\n".join(f"Act: {g}" for g in self.complete(prompt))] * n
-        raise ValueError(f"unknown role {prompt.role!r}")
+    def answer(self, prompt: Prompt) -> str:
+        return self._roles[prompt.role](prompt)
+
+    def answer_messages(self, messages: Sequence[tuple[str, str]]) -> str:
+        """What the backend answers: the rendering read back, then answered."""
+        return self.answer(parse_messages(messages))
 
     # --- the adapter -------------------------------------------------------------------------------
 
@@ -269,15 +289,20 @@ class InContextLearner:
 
     # --- the actor ---------------------------------------------------------------------------------
 
+    def _instruction(self, prompt: Prompt, s: Sample) -> str:
+        """What a transcript says the task is: its instruction, and the step-by-step ones where shown."""
+        return " ".join([s.task, *s.instructions]) if prompt.instructions else s.task
+
     def _substitution(self, prompt: Prompt, ex: Sample) -> dict[str, str]:
         """Example object type -> query object type."""
         q = prompt.query
         if prompt.knowledge and ex.pddl is not None and q.pddl is not None:
             pairs = [(getattr(ex.pddl, k), getattr(q.pddl, k)) for k in _ROLE_KEYS]
         else:
-            ex_m = sorted(self.grounder.mentions(ex.task, threshold=MENTION_THRESHOLD), key=lambda m: m.start)
+            ex_text, q_text = self._instruction(prompt, ex), self._instruction(prompt, q)
+            ex_m = sorted(self.grounder.mentions(ex_text, threshold=MENTION_THRESHOLD), key=lambda m: m.start)
             q_m = sorted(
-                self.grounder.mentions(q.task, seen=q.seen, threshold=MENTION_THRESHOLD), key=lambda m: m.start
+                self.grounder.mentions(q_text, seen=q.seen, threshold=MENTION_THRESHOLD), key=lambda m: m.start
             )
             pairs = list(zip([m.type for m in ex_m], [m.type for m in q_m], strict=False))
         out: dict[str, str] = {}
@@ -291,13 +316,7 @@ class InContextLearner:
         """The example's steps with its objects replaced by the query's; a step the new object cannot take
         (opening a sink: the vocabulary's affordances say so) is left out."""
         sub = self._substitution(prompt, ex)
-        out = []
-        for s in ex.steps:
-            target = sub.get(s.subgoal.target, s.subgoal.target)
-            if target != s.subgoal.target and not affords(s.subgoal.action, target):
-                continue
-            out.append(replace(s, subgoal=Subgoal(s.subgoal.action, target)))
-        return out
+        return [replace(s, subgoal=g) for s in ex.steps if (g := _mapped(sub, s.subgoal)) is not None]
 
     def propose(self, prompt: Prompt) -> list[Subgoal]:
         """Candidate next sub-goals, best first: for each example, the step after the longest run of it that
@@ -322,51 +341,95 @@ class InContextLearner:
     def imagine(self, prompt: Prompt) -> str:
         """The result the examples show for the proposed sub-goal (substituted): the feedback of its first
         occurrence in the nearest example that has it; "OK" when none does."""
-        proposal = prompt.query.completion[0]
         for ex in prompt.examples:
             for s in self._substituted(prompt, ex):
-                if s.subgoal == proposal:
+                if s.subgoal == prompt.query.proposal:
                     return s.feedback
         return "OK"
 
-    # --- the critic and the hindsight roles --------------------------------------------------------
-
-    def _alignment(self, prompt: Prompt) -> tuple[int, int, list[Subgoal]]:
-        """(matched, total, rest) against the example the query's successful steps follow furthest (the
-        nearest on ties): how many sub-goals of it the query achieved, how many it has (Stop excluded), and
-        what remains."""
-        done = [s.subgoal for s in prompt.query.steps if s.ok and s.subgoal.action != "Stop"]
-        best: tuple[int, int, list[Subgoal]] | None = None
+    def complete(self, prompt: Prompt) -> list[Subgoal]:
+        """LLM-Planner's rest of the plan: the example the query's successful steps follow furthest (the
+        nearest on ties), from where they stopped, then Stop."""
+        done = _achieved(prompt.query.steps)
+        best: tuple[int, list[Subgoal]] | None = None
         for ex in prompt.examples:
-            sub = self._substitution(prompt, ex)
-            plan = [s.subgoal for s in self._substituted(prompt, ex) if s.ok and s.subgoal.action != "Stop"]
-            plan += [Subgoal(g.action, sub.get(g.target, g.target)) for g in ex.completion]
-            plan = [g for g in plan if g.action != "Stop"]
+            plan = _achieved(self._substituted(prompt, ex))
             matched, position = _subsequence(done, plan)
-            candidate = (matched, len(plan), plan[position:])
-            if best is None or candidate[0] > best[0]:  # ties: the nearer example (the prompt's order)
-                best = candidate
-        return best if best is not None else (0, 1, [])
+            if best is None or matched > best[0]:
+                best = (matched, plan[position:])
+        return [*(best[1] if best else []), STOP]
 
-    def value(self, prompt: Prompt) -> tuple[int, int]:
+    # --- the critic --------------------------------------------------------------------------------
+
+    def value(self, prompt: Prompt) -> tuple[int, int, list[Subgoal]]:
+        """(a, b, the sub-goals the task needs) for the query, learnt from the critic examples: the example
+        whose plan the query's successful steps follow furthest (the nearest on ties) says what the task
+        needs (the plan its critic lists, else its own successful steps, substituted) and what its own
+        rollout is worth (a_e/b_e); the query is worth a_e plus how much further along that plan it got than
+        the example's rollout did (a difference, so the examples' values move the answer), within 0..b_e."""
+        done = _achieved(prompt.query.steps)
+        best: tuple[int, int, int, list[Subgoal]] | None = None
+        for ex in prompt.examples:
+            try:
+                a_e, b_e = parse_value(ex.critic)
+            except ParseError:
+                continue
+            sub = self._substitution(prompt, ex)
+            own = _achieved(self._substituted(prompt, ex))
+            listed = critic_plan(ex.critic)
+            plan = own if listed is None else [g for x in listed if (g := _mapped(sub, x)) is not None]
+            m_q, _ = _subsequence(done, plan)
+            m_e, _ = _subsequence(own, plan)
+            if best is None or m_q > best[0]:
+                best = (m_q, min(max(a_e + m_q - m_e, 0), b_e), b_e, plan)
+        if best is None:
+            return 0, 1, []
+        return best[1], best[2], best[3]
+
+    def _critic(self, prompt: Prompt) -> str:
+        a, b, plan = self.value(prompt)
+        return f"Critic: {critic_text(plan, a, b)}"
+
+    # --- the hindsight roles -----------------------------------------------------------------------
+
+    def relabeled(self, prompt: Prompt) -> tuple[int, list[Subgoal], list[Subgoal]]:
+        """(matched, R without Stop, the completion) of a relabeling query: how many of the ground-truth
+        rollout's sub-goals the incomplete rollout achieved in order, and the actions that finish it from
+        its state: the object R holds at that point taken back from where the rollout left it (opening and
+        closing its receptacle), steps already true dropped, then the rest of R and Stop."""
         q = prompt.query
-        if prompt.role == "critic_relabel":
-            done = sum(1 for s in q.steps if s.ok and s.subgoal.action != "Stop")
-            rest = sum(1 for g in q.completion if g.action != "Stop")
-            return min(done, done + rest), max(done + rest, 1)
-        matched, total, _ = self._alignment(prompt)
-        return min(matched, total), max(total, 1)
+        truth = [g for g in q.truth if g.action != "Stop"]
+        matched, position = _subsequence(_achieved(q.steps), truth)
+        held, opened = belief((s.subgoal, s.ok) for s in q.steps)
+        needed, _ = belief((g, True) for g in truth[:position])
+        fix: list[Subgoal] = []
+        if needed is not None and held != needed:
+            where = next((s.subgoal.target for s in reversed(q.steps) if s.ok and s.subgoal.action == "PutObject"), "")
+            closed = Subgoal("OpenObject", where) in [s.subgoal for s in q.steps] and where not in opened
+            fix = [Subgoal("PickupObject", needed)]
+            if closed:
+                fix = [Subgoal("OpenObject", where), *fix, Subgoal("CloseObject", where)]
+        rest = truth[position:]
+        while rest and (
+            (rest[0].action == "PickupObject" and rest[0].target == held and not fix)
+            or (rest[0].action == "OpenObject" and rest[0].target in opened)
+        ):
+            rest = rest[1:]
+        return matched, truth, [*fix, *rest, STOP]
 
     def think(self, prompt: Prompt) -> str:
-        matched, total, rest = self._alignment(prompt)
+        matched, truth, completion = self.relabeled(prompt)
         failed = [s for s in prompt.query.steps if not s.ok]
-        why = f" '{failed[-1].subgoal}' failed ({failed[-1].feedback})." if failed else ""
-        todo = f" It still has to {rest[0]}." if rest else " Nothing is missing but Stop."
-        return f"The robot achieved {matched} of the {total} sub-goals the task needs.{why}{todo}"
+        why = f", '{failed[-1].subgoal}' failed ({failed[-1].feedback})" if failed else ""
+        todo = ", ".join(map(str, completion[:-1])) or "nothing but Stop"
+        return (
+            f"According to the groundtruth rollout, in this incomplete rollout, I achieved {matched} of the "
+            f"{len(truth)} subgoals{why}; I need to {todo}."
+        )
 
-    def complete(self, prompt: Prompt) -> list[Subgoal]:
-        _, _, rest = self._alignment(prompt)
-        return [*rest, Subgoal("Stop", NIL)]
+    def _critic_relabel(self, prompt: Prompt) -> str:
+        matched, truth, _ = self.relabeled(prompt)
+        return f"Critic: {critic_text(truth, matched, len(truth))}"
 
 
 def _shape(p: PddlArgs | None) -> tuple[str, bool, bool, tuple[str, ...]]:
@@ -397,3 +460,16 @@ def _subsequence(done: Sequence[Subgoal], plan: Sequence[Subgoal]) -> tuple[int,
             position += 1
             matched += 1
     return matched, position
+
+
+def _achieved(steps: Sequence[Step]) -> list[Subgoal]:
+    """The sub-goals of a transcript that took effect, Stop left out."""
+    return [s.subgoal for s in steps if s.ok and s.subgoal.action != "Stop"]
+
+
+def _mapped(sub: dict[str, str], g: Subgoal) -> Subgoal | None:
+    """`g` with its object substituted, or None when the new object cannot take the action."""
+    target = sub.get(g.target, g.target)
+    if target != g.target and not affords(g.action, target):
+        return None
+    return Subgoal(g.action, target)

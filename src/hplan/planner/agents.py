@@ -20,15 +20,14 @@ from typing import Any
 from hplan.alfred.dataset import Episode
 from hplan.alfred.goals import goal_conditions
 from hplan.alfred.pddl import PddlArgs
-from hplan.alfred.rollout import STOP, Subgoal
-from hplan.alfred.vocab import OBJECT_TYPES
+from hplan.alfred.rollout import STOP, Subgoal, belief
+from hplan.alfred.vocab import ACTIONS, OBJECT_TYPES
 from hplan.llm.client import LLM, Meter
 from hplan.llm.prompt import (
     ParseError,
     Prompt,
     Sample,
     Step,
-    parse_action,
     parse_actions,
     parse_feedback,
     parse_pddl,
@@ -39,31 +38,24 @@ from hplan.retrieval import LegalSpaceMapper
 from hplan.sim.executor import Executor, start_episode
 
 
-def belief(steps: tuple[Step, ...]) -> tuple[str | None, tuple[str, ...]]:
-    """What the planner believes it holds and which receptacles are open, from the feedback alone."""
-    held: str | None = None
-    open_: list[str] = []
-    for s in steps:
-        if not s.ok:
-            continue
-        g = s.subgoal
-        if g.action == "PickupObject":
-            held = g.target
-        elif g.action == "PutObject":
-            held = None
-        elif g.action == "OpenObject" and g.target not in open_:
-            open_.append(g.target)
-        elif g.action == "CloseObject" and g.target in open_:
-            open_.remove(g.target)
-    return held, tuple(open_)
-
-
 def state_text(steps: tuple[Step, ...]) -> str:
     """The "history information" line: what is held and what is open."""
-    held, open_ = belief(steps)
+    held, open_ = belief((s.subgoal, s.ok) for s in steps)
     hand = f"You are holding a {held}." if held else "Your hand is empty."
     opened = f" Open: {', '.join(open_)}." if open_ else " Nothing is open."
     return hand + opened
+
+
+def legal(mapper: LegalSpaceMapper | None, g: Subgoal, seen: tuple[str, ...]) -> Subgoal:
+    """A parsed sub-goal mapped into the legal space, as the paper's frozen BERT does: an unknown action name
+    to the nearest action type, an unknown object to the nearest type (among those seen)."""
+    if mapper is None:
+        return g
+    action = g.action if g.action in ACTIONS else mapper.map_action(g.action).value
+    if action == "Stop":
+        return STOP
+    target = g.target if g.target in OBJECT_TYPES else mapper.map_object(g.target, seen).value
+    return Subgoal(action, target)
 
 
 @dataclass(frozen=True)
@@ -108,17 +100,11 @@ class Planner:
     def _failed(self, role: str, text: str, error: Exception) -> None:
         self.parse_failures.append({"role": role, "raw": text, "error": str(error)})
 
-    def _legal(self, g: Subgoal, seen: tuple[str, ...]) -> Subgoal:
-        """A parsed sub-goal mapped into the legal space (object types the vocabulary knows)."""
-        if g.action == "Stop" or g.target in OBJECT_TYPES or self.mapper is None:
-            return g
-        return Subgoal(g.action, self.mapper.map_object(g.target, seen).value)
-
     async def adapt(self, seen: tuple[str, ...]) -> PddlArgs | None:
         if not self.cfg.adapter:
             return None
         prompt = Prompt("adapter", self.adapter_examples, Sample(self.task, seen))
-        text = (await self.llm.ask(prompt, 1, self.meter))[0]
+        text = await self.llm.ask(prompt, self.meter)
         try:
             return parse_pddl(text)
         except ParseError as exc:
@@ -129,16 +115,18 @@ class Planner:
         return Sample(self.task, seen, pddl, steps, state=state_text(steps))
 
     async def _actor(self, examples: tuple[Sample, ...], tag: str, n: int, query: Sample) -> list[Subgoal]:
+        """Up to n distinct actions from one reply that lists them (one call, whatever n: a model at
+        temperature 0 would give n identical samples)."""
         if n < 1 or not examples:
             return []
-        prompt = Prompt("actor", examples, query, knowledge=self.cfg.adapter, tags=(tag,))
-        out = []
-        for text in await self.llm.ask(prompt, n, self.meter):
-            try:
-                out.append(self._legal(parse_action(text), query.seen))
-            except ParseError as exc:
-                self._failed("actor", text, exc)
-        return out
+        prompt = Prompt("actor", examples, query, knowledge=self.cfg.adapter, n=n, tags=(tag,))
+        text = await self.llm.ask(prompt, self.meter)
+        try:
+            actions = parse_actions(text, stop_at_stop=False)
+        except ParseError as exc:
+            self._failed("actor", text, exc)
+            return []
+        return list(dict.fromkeys(legal(self.mapper, g, query.seen) for g in actions))[:n]
 
     async def propose(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> list[Subgoal]:
         """W proposals, split over the actors (Actor_gt takes them all without hindsight), duplicates merged."""
@@ -153,7 +141,7 @@ class Planner:
         if not self.critic_examples:
             return 0.0
         prompt = Prompt("critic", self.critic_examples, self._query(pddl, seen, steps), knowledge=self.cfg.adapter)
-        text = (await self.llm.ask(prompt, 1, self.meter))[0]
+        text = await self.llm.ask(prompt, self.meter)
         try:
             a, b = parse_value(text)
         except ParseError as exc:
@@ -168,9 +156,9 @@ class Planner:
         it succeeds, and `belief` updates the hand and what is open); with `generator: llm`, a prompt."""
         if self.cfg.generator == "symbolic":
             return "OK"
-        query = replace(self._query(pddl, seen, steps), completion=(action,))
+        query = replace(self._query(pddl, seen, steps), proposal=action)
         prompt = Prompt("generator", self.gt_examples, query, knowledge=self.cfg.adapter)
-        text = (await self.llm.ask(prompt, 1, self.meter))[0]
+        text = await self.llm.ask(prompt, self.meter)
         try:
             return parse_feedback(text)
         except ParseError as exc:
@@ -209,9 +197,9 @@ class Planner:
         examples = self.library.gt.nearest(self.task, self.cfg.k_actor)
         query = Sample(self.task, seen, None, history, instructions=self.episode.high_descs)
         prompt = Prompt("plan", examples, query, knowledge=False, instructions=self.cfg.step_instructions)
-        text = (await self.llm.ask(prompt, 1, self.meter))[0]
+        text = await self.llm.ask(prompt, self.meter)
         try:
-            return [self._legal(g, seen) for g in parse_actions(text)]
+            return [legal(self.mapper, g, seen) for g in parse_actions(text)]
         except ParseError as exc:
             self._failed("plan", text, exc)
             return [STOP]

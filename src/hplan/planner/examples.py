@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from hplan.llm.prompt import Sample
+from hplan.llm.prompt import Sample, critic_text
 from hplan.pool import as_sample
 from hplan.retrieval import Encoder, Retriever
 
@@ -37,12 +37,16 @@ def shelf(samples: list[Sample], trials: list[str], encoder: Encoder, cache_path
     return Shelf(samples, trials, Retriever(encoder, [s.task for s in samples], trials, cache_path))
 
 
-def gt_critic_sample(s: Sample) -> Sample:
-    """A critic example from a ground-truth sample: its first half, valued by the share of the expert's
-    sub-goals done (what the critic learns when no hindsight samples exist)."""
-    body = [st for st in s.steps if st.subgoal.action != "Stop"]
-    a = len(body) // 2
-    return replace(s, steps=tuple(body[:a]), value=(a, max(len(body), 1)))
+def gt_critic_samples(s: Sample) -> list[Sample]:
+    """Critic examples from a ground-truth sample, valued as a critic would value them (b the sub-goals the
+    task needs): its first half, a/b, and the whole rollout, b/b. What the critic learns from when no
+    hindsight samples exist (collection, no_hindsight)."""
+    plan = [st.subgoal for st in s.steps if st.subgoal.action != "Stop"]
+    half = len(plan) // 2
+    return [
+        replace(s, steps=s.steps[:half], critic=critic_text(plan, half, len(plan))),
+        replace(s, critic=critic_text(plan, len(plan), len(plan))),
+    ]
 
 
 @dataclass
@@ -57,20 +61,21 @@ def build_library(gt: list[dict[str, Any]], hind: list[dict[str, Any]], encoder:
     """Shelves from pool records (gt: `hplan pool`'s samples; hind: `hplan relabel`'s)."""
     gt_samples = [as_sample(r) for r in gt]
     gt_trials = [r["task"] for r in gt]
-    actors = [r for r in hind if r["kind"] == "hindsight"]
-    critics = [r for r in hind if r["kind"] == "critic"]
+    critics = [(c, r["task"]) for r, s in zip(gt, gt_samples, strict=True) for c in gt_critic_samples(s)]
+    hind_actors = [r for r in hind if r["kind"] == "hindsight"]
+    hind_critics = [r for r in hind if r["kind"] == "critic"]
     return Library(
         gt=shelf(gt_samples, gt_trials, encoder, cache_dir / "emb-gt.npy"),
-        gt_critic=shelf([gt_critic_sample(s) for s in gt_samples], gt_trials, encoder, cache_dir / "emb-gt.npy"),
+        gt_critic=shelf([c for c, _ in critics], [t for _, t in critics], encoder, cache_dir / "emb-gt-critic.npy"),
         hind_actor=shelf(
-            [as_sample(r, renamed=True) for r in actors],
-            [r["task"] for r in actors],
+            [as_sample(r, renamed=True) for r in hind_actors],
+            [r["task"] for r in hind_actors],
             encoder,
             cache_dir / "emb-hind-actor.npy",
         ),
         hind_critic=shelf(
-            [as_sample(r, renamed=True) for r in critics],
-            [r["task"] for r in critics],
+            [as_sample(r, renamed=True) for r in hind_critics],
+            [r["task"] for r in hind_critics],
             encoder,
             cache_dir / "emb-hind-critic.npy",
         ),

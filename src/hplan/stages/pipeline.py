@@ -14,7 +14,6 @@ import json
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -22,20 +21,16 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from hplan.alfred.dataset import Episode, config_episodes
-from hplan.alfred.goals import goal_conditions
 from hplan.alfred.metrics import EpisodeScore, summarize
-from hplan.alfred.pddl import PddlArgs
-from hplan.alfred.rollout import STOP, Subgoal
 from hplan.artifacts import JsonlLog, header, read_jsonl, run_folder, write_json, write_jsonl
 from hplan.config import ExecutorConfig, check_at_most
 from hplan.errors import Interrupted, UsageError
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
-from hplan.llm.client import Meter, Models, describe
-from hplan.llm.prompt import ParseError, Prompt, Sample, Step, parse_actions, parse_think, parse_value
+from hplan.llm.client import Models, describe
+from hplan.planner import hindsight
 from hplan.planner.agents import run_episode
-from hplan.planner.examples import Library, build_library, shelf
-from hplan.pool import as_sample, choose, sample_record
-from hplan.sim.executor import start_episode
+from hplan.planner.examples import Library, build_library
+from hplan.pool import choose, sample_record
 
 Tick = Callable[[dict[str, Any]], None]
 # What the results depend on: an artifact's header hashes exactly these, so where files go, caches, timeouts
@@ -88,10 +83,18 @@ def read_records(path: Path, stage: str, make: str) -> list[dict[str, Any]]:
     return [r for r in read_jsonl(path) if r.get("kind") != "header"]
 
 
+def usable(record: dict[str, Any], require_replay: bool) -> bool:
+    """Whether a hindsight record becomes an in-context example: a critic sample whose critic parsed; an
+    actor sample, or with `relabel.require_replay` only one whose relabeled rollout replays to success."""
+    if record["kind"] == "critic":
+        return bool(record["critic"])
+    return record["check"]["success"] or not require_replay
+
+
 def library(cfg: DictConfig, models: Models, hindsight: bool) -> Library:
     gt = read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")
     hind = read_records(Path(cfg.relabel.path), "hindsight pool", "hplan relabel") if hindsight else []
-    hind = [r for r in hind if r["kind"] == "critic" or r.get("check", {}).get("success", False)]
+    hind = [r for r in hind if usable(r, cfg.relabel.require_replay)]
     return build_library(gt, hind, models.encoder, Path(cfg.encoder.cache_dir))
 
 
@@ -149,7 +152,9 @@ def collect(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     each task's own sample is left out of its prompts."""
     gt = read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")
     by_id = {e.id: e for e in episodes(cfg, "train")}
-    todo = [by_id[r["episode_id"]] for r in gt][: cfg.collect.limit]
+    # collect.limit takes the pool's task types in turn, so a small collection covers every type
+    turns = sorted(range(len(gt)), key=lambda i: (sum(r["task_type"] == gt[i]["task_type"] for r in gt[:i]), i))
+    todo = [by_id[gt[i]["episode_id"]] for i in turns][: cfg.collect.limit]
     ccfg = OmegaConf.merge(cfg, {"planner": {"hindsight": False, "name": "collect"}})
     out = Path(cfg.collect.dir) / "rollouts.jsonl"
     log = JsonlLog(out, header("collect", _node(ccfg, *RESULT_KEYS)))
@@ -161,122 +166,25 @@ def collect(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
 # --- relabel -----------------------------------------------------------------------------------------
 
 
-def _attempt_and_rest(s: Sample) -> tuple[Sample, list[Subgoal]]:
-    """A ground-truth sample cut in two: the first half as an attempt, the rest as its completion."""
-    body = [st for st in s.steps if st.subgoal.action != "Stop"]
-    half = len(body) // 2
-    return replace(s, steps=tuple(body[:half])), [st.subgoal for st in body[half:]] + [STOP]
-
-
-def _demo(s: Sample) -> Sample:
-    """An example for the Think and completion prompts, made from a ground-truth sample."""
-    attempt, rest = _attempt_and_rest(s)
-    think = f"The robot stopped after {len(attempt.steps)} of the task's sub-goals; it still has to {rest[0]}."
-    return replace(attempt, task=s.task, think=think, completion=tuple(rest))
-
-
-def _check(episode: Episode, cfg: DictConfig, subgoals: list[Subgoal]) -> tuple[dict[str, Any], list[Step]]:
-    """Replay a relabeled rollout in the executor: does it finish the task?"""
-    ex = start_episode(episode.trial, Path(cfg.data.root), cfg.executor, episode.id)
-    steps = []
-    for g in subgoals:
-        if ex.done:
-            break
-        steps.append(Step(g, ex.step(g).message))
-    s, ts = goal_conditions(episode.trial.task_type, episode.trial.pddl, ex.world)
-    return {"success": s == ts, "satisfied": s, "total": ts}, steps
-
-
 def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
-    """Hindsight samples from the collected rollouts: a failed one gets the LLM's Think and a completion
-    appended (checked by replaying it), and a critic sample valued by the LLM; a successful one is kept."""
+    """Hindsight samples from the collected rollouts (the paper's Algorithm "Hindsight Prompt", in
+    `hplan.planner.hindsight`): every pool task's rollout gets a Think, a completion and a critic, each
+    prompt shown the task's ground-truth rollout."""
     rollouts = read_records(Path(cfg.collect.dir) / "rollouts.jsonl", "collected rollouts", "hplan collect")
-    gt = read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")
-    by_task = {r["episode_id"]: r for r in gt}
+    by_task = {r["episode_id"]: r for r in read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")}
     train = {e.id: e for e in episodes(cfg, "train")}
     models = Models(cfg)
-    demos = shelf(
-        [_demo(as_sample(r)) for r in gt],
-        [r["task"] for r in gt],
-        models.encoder,
-        Path(cfg.encoder.cache_dir) / "emb-gt.npy",
-    )
+    root, executor = Path(cfg.data.root), ExecutorConfig(**cfg.executor)
     out = Path(cfg.relabel.path)
     log = JsonlLog(out, header("relabel", _node(cfg, *RESULT_KEYS, "collect.limit")), key="id")
     for r in rollouts:
-        if r["episode_id"] + "#hindsight" in log.done:
+        if r["episode_id"] + "#hindsight" in log.done or r.get("errored"):
             continue
-        records = asyncio.run(_relabel_one(cfg, r, by_task[r["episode_id"]], train[r["episode_id"]], demos, models))
-        for record in records:
-            log.append(record)
+        episode = train[r["episode_id"]]
+        job = hindsight.relabel(models.llm, models.mapper, by_task[r["episode_id"]], r, episode, root, executor)
+        log.append(*asyncio.run(job))  # its two records whole or neither
         tick(r)
     return out
-
-
-async def _relabel_one(
-    cfg: DictConfig, rollout: dict, sample: dict, episode: Episode, demos, models: Models
-) -> list[dict]:
-    pddl = PddlArgs(**sample["pddl"])
-    steps = tuple(Step(Subgoal.parse(x["choice"]), x["feedback"]) for x in rollout["planning"])
-    base = {
-        "source": "hindsight",
-        **episode.ids(),
-        "task_desc": episode.task_desc,
-        "task_renamed": pddl.task_text(),
-        "pddl": pddl.as_dict(),
-        "seen": sample["seen"],
-        "rollout_success": rollout["goal"]["success"],
-    }
-    meter = Meter()
-    failures: list[dict[str, str]] = []
-    attempt = Sample(pddl.task_text(), tuple(sample["seen"]), pddl, steps)
-    if rollout["goal"]["success"]:
-        completion: list[Subgoal] = []
-        think = "The robot finished the task."
-    else:
-        examples = demos.nearest(attempt.task, cfg.planner.k_actor, episode.trial.task)
-        text = (await models.llm.ask(Prompt("think", examples, attempt), 1, meter))[0]
-        try:
-            think = parse_think(text)
-        except ParseError as exc:
-            failures.append({"role": "think", "raw": text, "error": str(exc)})
-            think = ""
-        text = (await models.llm.ask(Prompt("completion", examples, replace(attempt, think=think)), 1, meter))[0]
-        try:
-            completion = parse_actions(text)
-        except ParseError as exc:
-            failures.append({"role": "completion", "raw": text, "error": str(exc)})
-            completion = [STOP]
-    executed = [st.subgoal for st in steps if st.subgoal.action != "Stop"]
-    check, replayed = _check(episode, cfg, executed + completion)
-    full = (
-        steps
-        if rollout["goal"]["success"]
-        else (*[st for st in steps if st.subgoal.action != "Stop"], *replayed[len(executed) :])
-    )
-    value_prompt = Prompt("critic_relabel", (), replace(attempt, completion=tuple(completion)))
-    text = (await models.llm.ask(value_prompt, 1, meter))[0]
-    try:
-        value = parse_value(text)
-    except ParseError as exc:
-        failures.append({"role": "critic_relabel", "raw": text, "error": str(exc)})
-        value = (0, max(len(executed) + len(completion), 1))
-    as_steps = [{"subgoal": str(st.subgoal), "feedback": st.feedback} for st in full]
-    attempt_steps = [{"subgoal": str(st.subgoal), "feedback": st.feedback} for st in steps]
-    return [
-        {
-            "kind": "hindsight",
-            "id": episode.id + "#hindsight",
-            **base,
-            "think": think,
-            "completion": [str(g) for g in completion],
-            "steps": as_steps,
-            "check": check,
-            "llm": meter.as_dict(),
-            "parse_failures": failures,
-        },
-        {"kind": "critic", "id": episode.id + "#critic", **base, "steps": attempt_steps, "value": list(value)},
-    ]
 
 
 # --- eval --------------------------------------------------------------------------------------------
@@ -300,7 +208,7 @@ def eval_episodes(cfg: DictConfig, split: str) -> list[Episode]:
 def eval_header(cfg: DictConfig, split: str) -> dict[str, Any]:
     keys = [*RESULT_KEYS]
     if cfg.planner.kind == "hindsight" and cfg.planner.hindsight:
-        keys.append("collect.limit")  # what the hindsight pool was made from
+        keys += ["collect.limit", "relabel.require_replay"]  # what the hindsight pool was made from
     return header("eval", _node(cfg, *keys), split=split, planner=cfg.planner.name)
 
 

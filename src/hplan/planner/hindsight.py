@@ -1,0 +1,109 @@
+"""Hindsight relabeling: the paper's Algorithm "Hindsight Prompt" (appendix, "More Algorithm").
+
+For every pool sample s, with the ground-truth rollout R, the task renamed from its PDDL arguments
+Ĩ = φ(P), and the rollout `traj` the planner collected on s's task with D_gt \\ {s} as its examples:
+
+    Think      <- LLM(Ĩ, traj, R)          (the "think" prompt)
+    completion <- LLM(Ĩ, traj, R, Think)   (the "completion" prompt)
+    critic     <- LLM(Ĩ, traj, R)          (the "critic_relabel" prompt)
+
+The actor sample is `traj` with the completion appended (the relabeled rollout τ̂, its appended steps shown
+as `>OK` like the rest of a transcript), the critic sample `traj` with the critic. Every pool task yields
+both, successful rollouts too, as in the algorithm. Each relabeled rollout is also replayed in the executor
+and `check` records whether it finishes the task: a recorded field, and with `relabel.require_replay=true`
+a filter on the actor samples the planner sees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from hplan.alfred.dataset import Episode
+from hplan.alfred.goals import goal_conditions
+from hplan.alfred.pddl import PddlArgs
+from hplan.alfred.rollout import STOP, Subgoal
+from hplan.config import ExecutorConfig
+from hplan.llm.client import LLM, Meter
+from hplan.llm.prompt import ParseError, Prompt, Sample, Step, parse_actions, parse_critic, parse_think
+from hplan.planner.agents import legal
+from hplan.retrieval import LegalSpaceMapper
+from hplan.sim.executor import start_episode
+
+
+def attempt_of(rollout: dict[str, Any]) -> tuple[Step, ...]:
+    """The collected rollout's executed sub-goals with their feedback, a final Stop left out: the
+    incomplete rollout the relabeling completes."""
+    steps = tuple(Step(Subgoal.parse(x["choice"]), x["feedback"]) for x in rollout["planning"])
+    return steps[:-1] if steps and steps[-1].subgoal.action == "Stop" else steps
+
+
+def replay(episode: Episode, root: Path, executor: ExecutorConfig, subgoals: list[Subgoal]) -> dict[str, Any]:
+    """Does this rollout finish the task when the executor runs it from the episode's start?"""
+    ex = start_episode(episode.trial, root, executor, episode.id)
+    for g in subgoals:
+        if ex.done:
+            break
+        ex.step(g)
+    s, ts = goal_conditions(episode.trial.task_type, episode.trial.pddl, ex.world)
+    return {"success": s == ts, "satisfied": s, "total": ts}
+
+
+async def relabel(
+    llm: LLM,
+    mapper: LegalSpaceMapper,
+    sample: dict[str, Any],
+    rollout: dict[str, Any],
+    episode: Episode,
+    root: Path,
+    executor: ExecutorConfig,
+) -> list[dict[str, Any]]:
+    """The hindsight actor sample and critic sample of one pool sample (`hplan pool`'s record) from the
+    rollout collected on its task."""
+    pddl = PddlArgs(**sample["pddl"])
+    truth = tuple(Subgoal.parse(s["subgoal"]) for s in sample["steps"])
+    attempt = attempt_of(rollout)
+    query = Sample(pddl.task_text(), steps=attempt, truth=truth)
+    meter = Meter()
+    failures: list[dict[str, str]] = []
+
+    async def ask(prompt: Prompt, parse: Any, fallback: Any) -> Any:
+        text = await llm.ask(prompt, meter)
+        try:
+            return parse(text)
+        except ParseError as exc:
+            failures.append({"role": prompt.role, "raw": text, "error": str(exc)})
+            return fallback
+
+    think = await ask(Prompt("think", (), query), parse_think, "")
+    completion = await ask(Prompt("completion", (), replace(query, think=think)), parse_actions, [STOP])
+    completion = [legal(mapper, g, tuple(sample["seen"])) for g in completion]
+    if completion[-1].action != "Stop":
+        completion.append(STOP)
+    critic = await ask(Prompt("critic_relabel", (), query), parse_critic, "")
+    body = [st.subgoal for st in attempt]
+    base = {
+        "source": "hindsight",
+        **episode.ids(),
+        "task_desc": episode.task_desc,
+        "task_renamed": query.task,
+        "pddl": pddl.as_dict(),
+        "seen": sample["seen"],
+        "rollout_success": rollout["goal"]["success"],
+    }
+    as_steps = [{"subgoal": str(st.subgoal), "feedback": st.feedback} for st in attempt]
+    return [
+        {
+            "kind": "hindsight",
+            "id": episode.id + "#hindsight",
+            **base,
+            "think": think,
+            "completion": [str(g) for g in completion],
+            "steps": as_steps + [{"subgoal": str(g), "feedback": "OK"} for g in completion],
+            "check": replay(episode, root, executor, body + completion),
+            "llm": meter.as_dict(),
+            "parse_failures": failures,
+        },
+        {"kind": "critic", "id": episode.id + "#critic", **base, "steps": as_steps, "critic": critic},
+    ]
