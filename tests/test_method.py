@@ -52,7 +52,9 @@ def test_relabel_prompts_show_the_ground_truth_rollout_for_every_pool_task(base,
     pool = {r["episode_id"]: r for r in records(Path(cfg.pool.path))}
     out = records(Path(cfg.relabel.path))
     # every pool task yields an actor and a critic sample, the successful rollouts too (the algorithm)
-    assert sorted(r["id"] for r in out) == sorted(f"{r['episode_id']}#{k}" for r in rollouts for k in ("hindsight", "critic"))
+    assert sorted(r["id"] for r in out) == sorted(
+        f"{r['episode_id']}#{k}" for r in rollouts for k in ("hindsight", "critic")
+    )
     assert any(r["rollout_success"] for r in out) and not all(r["rollout_success"] for r in out)
     by_task = {}
     for p in prompts:
@@ -181,8 +183,10 @@ def test_the_offline_learner_reads_only_the_rendered_messages(base, prompts, enc
         # a prompt whose rendering is the same, built with fields the rendering leaves out changed
         hidden = replace(
             p,
-            examples=tuple(replace(e, instructions=("secret",) if not p.instructions else e.instructions,
-                                   state="secret") for e in p.examples),  # fmt: skip
+            examples=tuple(
+                replace(e, instructions=("secret",) if not p.instructions else e.instructions, state="secret")
+                for e in p.examples
+            ),  # fmt: skip
             tags=("other",),
         )
         assert hidden.messages() == p.messages()
