@@ -32,7 +32,7 @@ def main(splits: list[str]) -> None:
             for e, nearest in zip(eps, retriever.query([e.task_desc for e in eps], 5), strict=True):
                 seen = tuple(start_episode(e.trial, root, executor, e.id).seen_types())
                 prompt = Prompt("adapter", tuple(pool[i] for i in nearest), Sample(e.task_desc, seen))
-                pred, truth = parse_pddl(learner.answer(prompt)[0]), PddlArgs.of_trial(e.trial)
+                pred, truth = parse_pddl(learner.answer(prompt)), PddlArgs.of_trial(e.trial)
                 correct.update(k for k in PddlArgs.keys() if getattr(pred, k) == getattr(truth, k))
                 correct["all seven"] += pred == truth
             cells = ", ".join(f"{k} {100 * correct[k] / len(eps):.1f}" for k in (*PddlArgs.keys(), "all seven"))

@@ -47,6 +47,7 @@ from hplan.llm.backends import Request
 from hplan.llm.cache import ResponseCache
 from hplan.llm.offline import OfflineBackend
 from hplan.llm.prompt import Prompt, Sample
+from hplan.planner.examples import gt_critic_samples
 from hplan.pool import as_sample, choose, sample_record
 from hplan.retrieval import Retriever, load_encoder
 from hplan.config import ExecutorConfig
@@ -61,13 +62,14 @@ prompts = []
 for i, q in enumerate(queries * 8):
     examples = tuple(pool[j] for j in retriever.query([q.task], 3)[0][1:])
     query = Sample(q.task, q.seen, q.pddl, q.steps[: i % 6])
-    prompts.append(Prompt("actor" if i % 2 else "critic", examples, query))
+    critics = tuple(c for e in examples for c in gt_critic_samples(e))[:2]
+    prompts.append(Prompt("actor", examples, query, n=2) if i % 2 else Prompt("critic", critics, query))
 backend = OfflineBackend(encoder, ResponseCache(sys.argv[1] + "/llm.sqlite"))
 out = {}
 for label in ("cold", "warm"):
     t = time.perf_counter()
     for p in prompts:
-        backend.complete(Request("offline", p.messages(), n=1 if p.role == "critic" else 2, prompt=p))
+        backend.complete(Request("offline", p.messages()))
     out[label] = len(prompts) / (time.perf_counter() - t)
 print(json.dumps({"prompts": len(prompts), **out}))
 """
