@@ -134,6 +134,8 @@ def test_metrics_of_no_episodes_or_no_weight_are_valid_json():
     weightless = summarize([EpisodeScore("pick_and_place_simple", 1, 1, 0, 3)])["overall"]
     assert weightless["SR"] == 1.0 and weightless["PLWSR"] is None
     json.dumps([nothing, weightless], allow_nan=False)
+    table = cli.metrics_table(nothing, "no episodes")
+    assert [list(col.cells) for col in table.columns][2:] == [["—"]] * 4  # SR, GC, PLWSR, PLWGC of "all"
 
 
 def test_high_descs_as_a_string_is_not_split_into_characters(root, tmp_path):

@@ -155,3 +155,9 @@ def test_a_sweep_with_more_shards_than_episodes_is_refused_whole(small_root, pla
     overrides = ["eval.split=valid_seen", "eval.num_shards=4", "eval.shard=0,1,2,3"]
     refused(hplan("sweep", f"data.root={small_root}", *places, *overrides), "eval.num_shards=4", "in [1, 3]")
     nothing_written(tmp_path)
+
+
+def test_hydras_own_flags_still_reach_it(tmp_path):
+    """The checks skip Hydra's flags (they print and run nothing): `hplan sweep --help` is Hydra's help."""
+    result = hplan("sweep", "--help", f"runs_dir={tmp_path}")
+    assert result.exit_code == 0 and "powered by Hydra" in result.output, result.output

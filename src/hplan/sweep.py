@@ -42,12 +42,14 @@ def jobs(overrides: list[str]) -> list[list[str]]:
 
 def run_sweep(overrides: list[str]) -> None:
     """Check every job, then hand Hydra `-m` and the overrides (it reads them from sys.argv). A job that
-    fails raises its own error here (HYDRA_FULL_ERROR), for the CLI to report in one line."""
+    fails raises its own error here (HYDRA_FULL_ERROR), for the CLI to report in one line. With one of
+    Hydra's own flags (--help, --cfg job, ...) Hydra only prints: nothing to check."""
     from hplan.stages.pipeline import eval_episodes
 
-    for job in jobs(overrides):
-        cfg = compose(job)
-        eval_episodes(cfg, cfg.eval.split)
+    if not any(arg.startswith("-") for arg in overrides):
+        for job in jobs(overrides):
+            cfg = compose(job)
+            eval_episodes(cfg, cfg.eval.split)
     sys.argv = ["hplan-sweep", "-m", *overrides]
     before = os.environ.get("HYDRA_FULL_ERROR")
     os.environ["HYDRA_FULL_ERROR"] = "1"
