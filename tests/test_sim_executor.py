@@ -107,7 +107,7 @@ def test_reaching_the_goal_does_not_end_the_episode(valid_seen, cfg):
     episode = first(valid_seen, "pick_and_place_simple", object_sliced=False)
     ex, _ = run(episode, cfg, episode.trial.expert[:-1])  # everything but Stop
     assert conditions(episode, ex) == (1, 1) and not ex.done
-    ex.step(Subgoal("PickupObject", episode.trial.pddl["object_target"]))  # undo it
+    ex.step(next(s for s in episode.trial.expert if s.action == "PickupObject"))  # undo it
     assert conditions(episode, ex) == (0, 1)
 
 

@@ -4,14 +4,23 @@
 looks at the task's goal:
 
 - Instance choice. Among the instances of the type it knows of (seen, and not inside a closed receptacle)
-  it takes the nearest to where the agent stands; for OpenObject it prefers a closed instance, for
-  CloseObject and PutObject an open one, for ToggleObjectOn/Off one that is off/on, for
-  PickupObject one it has not put down itself unless an appliance acted on it since (it was put there to be
-  cleaned, heated or cooled), and among those one inside the receptacle it last worked at. Ties break by
-  id.
-- Exploring. When it knows no instance of the type, it walks to the viewpoints of the room (the receptacles'
+  it takes the nearest to where the agent stands, preferring, in this order:
+  1. one the action changes: for OpenObject a closed instance, for CloseObject and PutObject an open one,
+     for ToggleObjectOn/Off one that is off/on; for PickupObject one it has not put down itself unless an
+     appliance acted on it since (it was put there to be cleaned, heated or cooled);
+  2. for PickupObject, one inside the receptacle it last worked at; for every other action, the instance of
+     that type it last acted on, or the faucet of the basin it last worked at. So the two objects of a
+     pick-two go into one receptacle, the fridge it opened is the one it closes, and the water runs into
+     the basin it just filled.
+  Ties break by id.
+- Looking inside. A sub-goal on a movable object right after an OpenObject whose receptacle does not hold
+  one (the object is in another cabinet or drawer than the one opened) first opens the other closed
+  instances of that receptacle's type, nearest first (exploring for more once it knows no more), closing
+  again each that lacks it, until one shows it; every open and close costs a step like any interaction.
+- Exploring. When it knows no instance of the type (for PickupObject: none but those it put down itself, as
+  picking up again means another one), it walks to the viewpoints of the room (the receptacles'
   interaction poses, then the fixed objects), nearest first, looking around at each, until one is seen; if
-  none is, the sub-goal fails with "<Type> not found".
+  none is, it acts on one it put down, else the sub-goal fails with "<Type> not found".
 - View model. From where it stands the agent sees every object within `view_radius` metres that is not
   inside a closed receptacle; opening a receptacle shows its contents. `seen_types()` is what the planner
   is told ("the objects you have seen").
@@ -43,9 +52,9 @@ from omegaconf import DictConfig
 
 from hplan.alfred.dataset import Trial
 from hplan.alfred.rollout import Subgoal
-from hplan.alfred.vocab import KNIVES, SLICE_PIECES, SLICEABLE, accepts, sliced_type
+from hplan.alfred.vocab import KNIVES, PICKUPABLE, SLICE_PIECES, SLICEABLE, accepts, sliced_type
 from hplan.config import ExecutorConfig
-from hplan.sim.world import Obj, World, build_world
+from hplan.sim.world import Obj, World, build_world, nearest_basin
 
 LOOK_AROUND_STEPS = 4
 TURN_AND_LOOK_STEPS = 2
@@ -77,6 +86,8 @@ class Executor:
         self.known: set[str] = set()
         self.put_down: set[str] = set()  # instances the agent placed and no appliance has acted on since
         self.here: str | None = None  # the receptacle the agent last worked at (opened, closed, put into)
+        self.last_used: dict[str, str] = {}  # object type -> the instance of it the agent last acted on
+        self.just_opened: str | None = None  # the receptacle the last sub-goal opened
         self.visited: set[tuple[float, float]] = set()
         self._reveal()
 
@@ -116,10 +127,12 @@ class Executor:
         if cause != "ok":
             return self._fail(cause, message, start, target.id)
         self._apply(subgoal.action, target)
+        self.just_opened = target.id if subgoal.action == "OpenObject" else None
         return Feedback(True, "OK", "ok", self.steps - start, target.id)
 
     def _fail(self, cause: str, message: str, start: int, instance: str | None = None) -> Feedback:
         self.fails += 1
+        self.just_opened = None
         if self.fails >= self.cfg.max_fails:
             self._end("max_fails")
         return Feedback(False, message, cause, self.steps - start, instance)
@@ -138,16 +151,18 @@ class Executor:
                 return None, ("unknown_instance", f"{sg.target} not found")
             self.known.add(obj.id)
             return obj, ("ok", "")
+        self._look_inside(sg)
         candidates = self._candidates(sg.target)
-        while not candidates and self._explore_once():
+        while not self._wanted(sg.action, candidates) and self._explore_once():
             candidates = self._candidates(sg.target)
         if not candidates:
             return None, ("not_found", f"{sg.target} not found")
-        preferred = [o for o in candidates if self._ready(sg.action, o)]
+        preferred = [o for o in self._wanted(sg.action, candidates) if self._ready(sg.action, o)]
         if sg.action == "PickupObject":
-            preferred = [o for o in preferred if o.id not in self.put_down]
             here = [o for o in preferred if self.here in self.world.ancestors(o.id)]
-            preferred = here or preferred
+        else:
+            here = [o for o in preferred if o.id == self.last_used.get(o.type) or self._acts_on_here(o)]
+        preferred = here or preferred
         pool = preferred or candidates
         return min(pool, key=lambda o: (self.world.distance(o), o.id)), ("ok", "")
 
@@ -158,6 +173,44 @@ class Executor:
             for oid in self.known
             if oid in w.objects and w.objects[oid].type == obj_type and oid != w.held and w.hidden(oid) is None
         ]
+
+    def _wanted(self, action: str, candidates: list[Obj]) -> list[Obj]:
+        """The candidates worth acting on: to pick up, one it has not put down itself (it wants another)."""
+        if action == "PickupObject":
+            return [o for o in candidates if o.id not in self.put_down]
+        return candidates
+
+    def _look_inside(self, sg: Subgoal) -> None:
+        """Acting on a movable object right after opening a receptacle that lacks it: open the other closed
+        instances of that receptacle's type, nearest first, until one shows it; each that lacks it is closed
+        again."""
+        opened = self.world.objects.get(self.just_opened) if sg.target in PICKUPABLE and self.just_opened else None
+        if opened is None or self._inside(sg, opened):
+            return
+        looked = {opened.id}
+        while True:
+            closed = [r for r in self._candidates(opened.type) if not r.is_open and r.id not in looked]
+            if not closed:
+                if self._explore_once():
+                    continue
+                return
+            r = min(closed, key=lambda r: (self.world.distance(r), r.id))
+            looked.add(r.id)
+            walk = self._nav_cost(r)
+            if self.steps + walk + 2 > self.cfg.max_steps:
+                return
+            self.steps += walk + 1
+            self._move_to(r)
+            self._apply("OpenObject", r)
+            if self._inside(sg, r):
+                return
+            self.steps += 1
+            self._apply("CloseObject", r)
+
+    def _inside(self, sg: Subgoal, receptacle: Obj) -> bool:
+        """Whether `receptacle` holds an instance of the sub-goal's type worth acting on."""
+        inside = [o for o in self._candidates(sg.target) if receptacle.id in self.world.ancestors(o.id)]
+        return bool(self._wanted(sg.action, inside))
 
     @staticmethod
     def _ready(action: str, o: Obj) -> bool:
@@ -261,8 +314,14 @@ class Executor:
                 return "not_sliceable", f"{o.type} cannot be sliced"
         return "ok", ""
 
+    def _acts_on_here(self, o: Obj) -> bool:
+        """Whether `o` is the faucet of the basin the agent last worked at."""
+        basin = self._basin(o) if o.type == "Faucet" else None
+        return basin is not None and basin.id == self.here
+
     def _apply(self, action: str, o: Obj) -> None:
         w = self.world
+        self.last_used[o.type] = o.id
         if o.receptacle and action != "PickupObject":
             self.here = o.id
         if action == "PickupObject":
@@ -298,9 +357,8 @@ class Executor:
             self._slice(o)
 
     def _basin(self, faucet: Obj) -> Obj | None:
-        """The SinkBasin a faucet runs into: the nearest one."""
         basins = [b for b in self.world.objects.values() if b.type == "SinkBasin"]
-        return min(basins, key=lambda b: (math.dist((b.x, b.z), (faucet.x, faucet.z)), b.id), default=None)
+        return nearest_basin(faucet, basins) if basins else None
 
     def _slice(self, o: Obj) -> None:
         w = self.world

@@ -187,12 +187,19 @@ def build_world(scene: SceneSpec, root: Path, expert_ids: tuple[tuple[str, str],
 
 
 def _add_faucets(objects: dict[str, Obj]) -> None:
-    """Every sink basin has its faucet: one the trajectory names within 1 m, else one at the basin."""
-    faucets = [o for o in objects.values() if o.type == "Faucet"]
-    for basin in [o for o in objects.values() if o.type == "SinkBasin"]:
-        if not any(math.hypot(f.x - basin.x, f.z - basin.z) < 1.0 for f in faucets):
+    """Every sink basin has its faucet: a faucet the trajectory names runs into the basin nearest it (as ALFRED
+    cleans); a basin that no named faucet runs into gets one of its own."""
+    basins = [o for o in objects.values() if o.type == "SinkBasin"]
+    served = {nearest_basin(f, basins).id for f in objects.values() if f.type == "Faucet" and basins}
+    for basin in basins:
+        if basin.id not in served:
             fid = "Faucet|" + "|".join(basin.id.split("|")[1:4])
             objects[fid] = Obj(fid, "Faucet", basin.x, basin.y, basin.z, basin.stand_x, basin.stand_z)
+
+
+def nearest_basin(faucet: Obj, basins: list[Obj]) -> Obj:
+    """The SinkBasin a faucet runs into: the nearest one (ALFRED's clean effect)."""
+    return min(basins, key=lambda b: (math.dist((b.x, b.z), (faucet.x, faucet.z)), b.id))
 
 
 def _align_mentioned_ids(objects: dict[str, Obj], mentioned: tuple[str, ...]) -> None:
@@ -232,11 +239,14 @@ def _place(world: World, sources: dict[str, str], expert_ids: tuple[tuple[str, s
     fixed = [o for o in objs.values() if o.receptacle and not o.pickupable and o.located]
     movables = [o for o in objs.values() if o.type in MOVABLE_RECEPTACLES]
     opened = _opened_before_pickup(expert_ids)
+    picked = {oid for action, oid in expert_ids if action == "PickupObject"}
     for o in objs.values():
         if not o.pickupable:
             continue
         src = sources.get(o.id)
-        if src is not None:
+        if src is None and o.id in picked:
+            parent = None  # the expert's pickup names no receptacle: it stands on none (the floor, a sink's rim)
+        elif src is not None:
             was_open = [objs[r] for r in opened.get(o.id, []) if r in objs and objs[r].type == src]
             same = was_open or [r for r in objs.values() if r.type == src and r.receptacle and r is not o]
             parent = _nearest(o, same)
