@@ -327,3 +327,18 @@ def test_json_writers_refuse_nan_rather_than_write_invalid_json(tmp_path):
     cfg = compose([])
     with pytest.raises(ValueError, match="not JSON compliant"):
         config_hash(OmegaConf.merge(cfg, {"executor": {"grid": math.nan}}))
+
+
+def test_bad_data_found_inside_a_sweep_job_is_one_line(root, tmp_path):
+    """A layout problem surfaces only while a job runs, in a joblib worker: it crosses back whole (the error
+    pickles) and ends the sweep with its one line and exit 2, not Hydra's or joblib's traceback."""
+    layout = _layout_of(root, "valid_seen")
+    layout.write_text(json.dumps({"Cabinet|x|0|0": [1.0, 2.0]}))
+    cmd = [sys.executable, "-m", "hplan", "sweep", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+           "planner=oracle", "eval.split=valid_seen", "eval.num_shards=2", "eval.shard=0,1", f"data.root={root}",
+           f"data.cache_dir={tmp_path / 'cache'}", f"runs_dir={tmp_path / 'runs'}",
+           f"llm.cache_path={tmp_path / 'llm.sqlite'}"]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {layout}: Cabinet|x|0|0 must be an objectId"), done.stderr

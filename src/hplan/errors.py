@@ -21,7 +21,12 @@ class DataError(UsageError):
     def __init__(self, path: object, problem: str, fix: str = "run `hplan data check` to list every problem"):
         self.path = str(path)
         self.problem = problem
+        self.fix = fix
         super().__init__(f"{self.path}: {problem} ({fix})")
+
+    def __reduce__(self) -> tuple:
+        """Rebuilt whole in another process: a sweep's job raises it in a joblib worker."""
+        return (type(self), (self.path, self.problem, self.fix))
 
 
 class Interrupted(HplanError):
