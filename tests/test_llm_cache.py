@@ -111,5 +111,6 @@ def test_many_processes_and_threads_write_one_file(tmp_path):
 def test_damaged_file_names_the_file_and_the_fix(tmp_path):
     path = tmp_path / "llm.sqlite"
     path.write_bytes(b"this is not sqlite at all, just bytes " * 100)
-    with pytest.raises(UsageError, match=r"llm\.sqlite: not a readable LLM response cache .*delete the file"):
+    with pytest.raises(UsageError, match=r"llm\.sqlite: not a usable LLM response cache .*move it aside") as error:
         ResponseCache(path)
+    assert "delete" not in str(error.value)  # never advise throwing away what may be recorded answers

@@ -197,7 +197,7 @@ def test_shards_merge_into_the_whole_run(work, tmp_path):
         (sharded / "hindsight-valid_unseen-shard1of3" / "episodes.jsonl").read_text().splitlines()[0] + "\n"
     )
     broken = hplan("merge", *common, f"eval.dir={sharded}", "eval.limit=9", "eval.num_shards=3")
-    assert broken.exit_code == 2 and "missing" in broken.output
+    assert broken.exit_code == 2 and "shard1of3/episodes.jsonl is incomplete (0 of 3 records)" in broken.output
 
 
 @pytest.mark.slow
@@ -231,7 +231,7 @@ def test_a_corrupted_cache_is_named(work, tmp_path):
     bad = tmp_path / "bad.sqlite"
     bad.write_bytes(b"this is not a database" * 100)
     _usage_error(hplan("eval", "--limit", "1", *common, f"llm.cache_path={bad}", f"eval.dir={tmp_path}"),
-                 "bad.sqlite", "delete")  # fmt: skip
+                 "bad.sqlite", "move it aside")  # fmt: skip
 
 
 @pytest.mark.parametrize(

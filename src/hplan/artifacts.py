@@ -1,22 +1,30 @@
-"""Run folders and their files: JSONL with a header record, JSON summaries, all written atomically.
+"""Run folders and their files: JSONL artifacts with a header record, JSON summaries.
 
 A run folder is assembled under a temporary name beside its final place and renamed into place at the end,
 so a stopped or failed run never leaves a half-written folder, and an existing run is never overwritten
 unless asked (then the old one is swapped out whole).
+
+A JSONL artifact (the pool, the collected rollouts, the hindsight pool, an eval's episodes) is written whole
+(`write_jsonl`) or appended record by record by one process at a time (`JsonlLog`); either way its header
+says how many records the finished artifact holds. `read_jsonl` refuses one that falls short (a stopped
+stage) with the command that completes it, and names a damaged line with `hplan repair`, which keeps every
+good record and puts the original beside them.
 """
 
 from __future__ import annotations
 
+import fcntl
+import itertools
 import json
 import os
 import shutil
+import socket
 import subprocess
 import tempfile
 import warnings
-from collections.abc import Iterable
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -55,30 +63,117 @@ def dumps(record: dict[str, Any]) -> str:
     return json.dumps(record, sort_keys=True, ensure_ascii=False, allow_nan=False)
 
 
-def write_json(path: Path, payload: Any) -> None:
-    """Replace `path` atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+def _write_whole(path: Path, data: bytes) -> None:
+    """Replace `path` with `data` atomically: a crash leaves the old file or the new one, never a mix."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2, sort_keys=True, allow_nan=False)
-        f.write("\n")
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
-def write_jsonl(path: Path, records: Iterable[dict[str, Any]]) -> None:
+def write_json(path: Path, payload: Any) -> None:
+    """Replace `path` atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_whole(path, (json.dumps(payload, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+
+
+def write_jsonl(path: Path, records: list[dict[str, Any]], key: str = "episode_id") -> None:
+    """Write a whole artifact at once (inside a run folder); its header, the first record, gets the count of
+    records by `key` that it holds, as every JSONL artifact's does."""
+    head, *rest = records
     with path.open("w") as f:
-        for record in records:
+        for record in (_counted(head, len({r[key] for r in rest}), key), *rest):
             f.write(dumps(record) + "\n")
 
 
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
+def _counted(head: dict[str, Any], expected: int, key: str) -> dict[str, Any]:
+    """`head` saying how many distinct records (by `key`) the finished artifact holds: what readers check."""
+    return {**head, "expected": expected, "key": key}
+
+
+def _record(line: bytes) -> dict[str, Any] | None:
+    """The record a line holds, or None for a damaged or torn one."""
     try:
-        with path.open() as f:
-            return [json.loads(line) for line in f if line.strip()]
+        record = json.loads(line)
+    except ValueError:  # also undecodable bytes
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _scan(path: Path) -> tuple[list[dict[str, Any]], int, bytes]:
+    """The records of a JSONL file's whole lines, the byte offset where they end, and its unterminated last
+    line (b"" when the file ends with a newline). A damaged whole line is refused with its number and the
+    command that keeps every good record."""
+    try:
+        data = path.read_bytes()
     except FileNotFoundError:
         raise UsageError(f"{path} does not exist: run the stage that writes it first") from None
-    except ValueError as exc:
-        raise UsageError(f"{path} is not valid JSONL ({exc}): rerun the stage that wrote it") from None
+    except OSError as exc:
+        raise UsageError(f"cannot read {path} ({exc.strerror}): point the stage at a readable file") from None
+    *lines, tail = data.split(b"\n")
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        record = _record(line)
+        if record is None:
+            raise UsageError(
+                f"{path}: line {number} is damaged (not a JSON record): run `hplan repair {path}` to keep every "
+                "good record (the original is kept beside it), then the same stage again"
+            )
+        records.append(record)
+    return records, len(data) - len(tail), tail
+
+
+def read_jsonl(path: Path, make: str | None = None) -> list[dict[str, Any]]:
+    """The records of a finished JSONL artifact, header first. One still being written, or stopped short of the
+    count its header expects, is refused with the command that completes it (`make`, else its stage's)."""
+    records, _, tail = _scan(path)
+    if (last := _record(tail)) is not None:
+        records.append(last)  # whole, only its newline is missing
+    head = records[0] if records else {}
+    command = make or (f"hplan {head['stage']}" if "stage" in head else "the stage that writes it")
+    if head.get("kind") != "header":
+        raise UsageError(f"{path} has no header record (empty, or not hplan's): run `{command}` to write it")
+    have, expected = len({r.get(head.get("key")) for r in records[1:]}), head.get("expected")
+    if expected is None or have < expected:
+        raise UsageError(
+            f"{path} is incomplete ({have} of {'?' if expected is None else expected} records): run `{command}` "
+            "again with the same options and overrides to complete it"
+        )
+    return records
+
+
+def repair_jsonl(path: Path) -> tuple[int, list[int], Path | None]:
+    """Keep the good records of a damaged JSONL artifact: the original moves aside (never lost) and the whole
+    records take its place. Returns how many were kept, the numbers of the lines dropped, and where the
+    original went (None when nothing was damaged and the file is left as it was)."""
+    if not path.is_file():
+        raise UsageError(f"{path} is not a file: name a JSONL artifact (a pool, rollouts.jsonl, episodes.jsonl)")
+    _lock(path)  # not while a run appends to it
+    lines = path.read_bytes().split(b"\n")
+    good, dropped = [], []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        if _record(line) is None:
+            dropped.append(number)
+        else:
+            good.append(line)
+    if not good or _record(good[0]).get("kind") != "header":
+        raise UsageError(f"{path}: its header line is damaged, so nothing says what made it: move it aside and rerun")
+    if not dropped:
+        return len(good) - 1, [], None
+    aside = path.with_name(f"{path.name}.damaged")
+    for n in itertools.count(1):
+        if not aside.exists():
+            break
+        aside = path.with_name(f"{path.name}.damaged{n}")
+    shutil.copy2(path, aside)
+    _write_whole(path, b"".join(line + b"\n" for line in good))
+    return len(good) - 1, dropped, aside
 
 
 @contextmanager
@@ -106,61 +201,85 @@ def run_folder(final: Path, cfg: DictConfig, overwrite: bool = False):
             shutil.rmtree(tmp)
 
 
-class JsonlLog:
-    """An append-only JSONL artifact that a stopped run resumes: header first, then one record per line,
-    each written whole and flushed. On reopening, a header from another config is refused, and a torn last
-    line (a crash mid-write) is dropped with a warning."""
+# The artifact locks this process holds, each until it exits: a lock that lived only as long as its log object
+# could outlive it in a traceback or vanish with a stray reference, and a process writes one artifact at a time.
+_HELD: dict[Path, IO[str]] = {}
 
-    def __init__(self, path: Path, head: dict[str, Any], key: str = "episode_id"):
+
+def _lock(path: Path) -> None:
+    """Take the lock of the artifact at `path` (the file `.<name>.lock` beside it) for the rest of this process,
+    or refuse: two processes appending to one artifact would record every item twice."""
+    key = path.resolve()
+    if key in _HELD:
+        return
+    lock = path.with_name(f".{path.name}.lock").open("a+")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        owner = lock.read().strip() or "another process"
+        lock.close()
+        raise UsageError(
+            f"{path} is being written by another hplan run ({owner}): wait for it to finish (one run at a time "
+            "per output; the shards of an eval, eval.shard=i, have outputs of their own)"
+        ) from None
+    lock.truncate(0)
+    lock.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+    lock.flush()
+    _HELD[key] = lock
+
+
+class JsonlLog:
+    """An append-only JSONL artifact that a stopped run resumes: a header, then one record per line, each
+    written whole and fsynced. The header says how many distinct records (by `key`) the finished artifact
+    holds, so that readers tell a finished artifact from a stopped one. One process writes it at a time.
+
+    On reopening, a header from another config is refused, a last record that lost its newline gets it back,
+    a torn last line (a crash mid-write) is dropped with a warning, and the expected count is updated (a
+    larger eval.limit resumes the same log)."""
+
+    def __init__(self, path: Path, head: dict[str, Any], expected: int, key: str = "episode_id"):
         self.path = path
         self.key = key
-        self.records: list[dict[str, Any]] = []
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            if path.exists():
-                self._resume(head)
-            else:
-                with path.open("w") as f:
-                    f.write(dumps(head) + "\n")
+            _lock(path)
+            self.records = self._open(_counted(head, expected, key))
         except OSError as exc:
             raise UsageError(f"cannot write {path} ({exc.strerror}): choose a writable runs_dir or path") from None
         self.done = {r[key] for r in self.records}
 
-    def _resume(self, head: dict[str, Any]) -> None:
-        lines = self.path.read_text().split("\n")
-        good: list[str] = []
-        for i, line in enumerate(lines):
-            if not line:
-                continue
-            try:
-                record = json.loads(line)
-            except ValueError:
-                if i >= len(lines) - 2:  # only the last line can be torn
-                    warnings.warn(
-                        f"{self.path}: dropped a torn last line (the run was stopped mid-write)", stacklevel=2
-                    )
-                    fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.")
-                    with os.fdopen(fd, "w") as f:
-                        f.write("".join(x + "\n" for x in good))
-                    os.replace(tmp, self.path)
-                    break
-                raise UsageError(
-                    f"{self.path}: line {i + 1} is not JSON: delete the file to start the stage afresh"
-                ) from None
-            good.append(line)
-            if i == 0:
-                if record.get("config_hash") != head["config_hash"]:
-                    raise UsageError(
-                        f"{self.path} was made with another config (hash {record.get('config_hash')} vs "
-                        f"{head['config_hash']}): use another output path or delete it"
-                    )
-            else:
-                self.records.append(record)
+    def _open(self, head: dict[str, Any]) -> list[dict[str, Any]]:
+        """The records an earlier run left (none for a new log), with the file made ready to append to."""
+        records, end, tail = _scan(self.path) if self.path.exists() else ([], 0, b"")
+        if tail and (last := _record(tail)) is not None:  # a whole record that lost its newline
+            records.append(last)
+            with self.path.open("ab") as f:
+                f.write(b"\n")
+        elif tail:
+            warnings.warn(f"{self.path}: dropped a torn last line (the run was stopped mid-write)", stacklevel=3)
+            os.truncate(self.path, end)
+        if not records:  # new, or stopped before its header was written
+            _write_whole(self.path, (dumps(head) + "\n").encode())
+            return []
+        old = records[0]
+        if old.get("kind") != "header":
+            raise UsageError(f"{self.path} is not an hplan artifact (no header): choose another path or move it aside")
+        if old.get("config_hash") != head["config_hash"]:
+            raise UsageError(
+                f"{self.path} was made with another config (hash {old.get('config_hash')} vs "
+                f"{head['config_hash']}): choose another output path, or move that file aside"
+            )
+        counted = _counted(old, head["expected"], head["key"])
+        if counted != old:
+            _write_whole(self.path, "".join(dumps(r) + "\n" for r in [counted, *records[1:]]).encode())
+        return records[1:]
 
-    def append(self, record: dict[str, Any]) -> None:
-        with self.path.open("a") as f:
-            f.write(dumps(record) + "\n")
+    def append(self, *records: dict[str, Any]) -> None:
+        """Append `records` in one write, flushed to disk: after a crash a group is whole or torn (dropped)."""
+        with self.path.open("ab") as f:
+            f.write("".join(dumps(r) + "\n" for r in records).encode())
             f.flush()
             os.fsync(f.fileno())
-        self.records.append(record)
-        self.done.add(record[self.key])
+        self.records.extend(records)
+        self.done.update(r[self.key] for r in records)

@@ -262,6 +262,24 @@ def merge(ctx: typer.Context, split: str = typer.Option(None, help="The split (d
     console.print(f"wrote {eval_dir(compose([*ctx.args, 'eval.num_shards=1', 'eval.shard=0']), split)}")
 
 
+@app.command()
+@reports_errors
+def repair(path: Path = typer.Argument(..., help="A JSONL artifact: a pool, rollouts.jsonl, episodes.jsonl.")) -> None:
+    """Keep every good record of a JSONL artifact with damaged lines; the original is kept beside it."""
+    from hplan.artifacts import repair_jsonl
+
+    kept, dropped, aside = repair_jsonl(path)
+    if aside is None:
+        console.print(f"{path}: no damaged line, {kept} records; left as it was", highlight=False, soft_wrap=True)
+        return
+    console.print(
+        f"{path}: kept {kept} records, dropped line(s) {', '.join(map(str, dropped))}; the original is {aside}. "
+        "Run its stage again to redo what was dropped.",
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
 @app.command(context_settings={**EXTRA, "help_option_names": []})
 @reports_errors
 def sweep(ctx: typer.Context) -> None:

@@ -2,13 +2,15 @@
 budget and the response cache.
 
 API keys come only from the environment (litellm reads OPENAI_API_KEY and friends itself); nothing here
-takes a key as an argument, and every error text kept or logged goes through `redact` first.
+takes a key as an argument, and every error text kept or logged, and every answer, goes through `redact`
+first. A missing or refused key stops a run at once: no retry can supply one.
 """
 
 from __future__ import annotations
 
 import abc
 import asyncio
+import enum
 import itertools
 import logging
 import os
@@ -28,6 +30,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 MAX_BACKOFF_S = 60.0
+CLAIM_POLL_S = 0.05  # how often a request claimed by another process is looked up again
 _RETRY_STATUS = {408, 409, 429}
 _SECRET_ENV_NAME = re.compile(r"(KEY|TOKEN|SECRET|PASSWORD)$", re.IGNORECASE)
 _SECRET_FIELD = re.compile(r"(?i)(api[_-]?key|authorization)(['\"]?\s*[:=]\s*['\"]?)(bearer\s+)?[^\s'\",}]+")
@@ -58,6 +61,13 @@ class Completion:
     completion_tokens: int
     cost_usd: float
     cached: bool = False
+
+
+class Claim(enum.Enum):
+    """What the response cache grants a request it has no answer for (`ResponseCache.claim`)."""
+
+    OURS = "ours"  # this process asks it now: `put` its answer or `release` the claim
+    BUSY = "busy"  # another live process (or task of this one) is asking it: ask again shortly
 
 
 @dataclass(frozen=True)
@@ -113,17 +123,24 @@ class Backend(abc.ABC):
     totals: UsageTotals
 
     async def acomplete(self, request: Request) -> Completion:
-        """The cached answer if there is one, else the backend's own, recorded in the cache."""
-        if self.cache is not None and self.cache.cacheable(request):
-            hit = self.cache.get(request)
-            if hit is not None:
-                self.totals.cache_hits += 1
-                self.totals.saved_cost_usd += hit.cost_usd
-                return hit
-            self.totals.cache_misses += 1
-        completion = await self._answer(request)
-        if self.cache is not None:
-            self.cache.put(request, completion)
+        """The cached answer if there is one, else the backend's own, recorded in the cache. The request is
+        claimed in the cache first: while another process or task asks it, this one waits for that answer
+        rather than paying for it again."""
+        if self.cache is None or not self.cache.cacheable(request):
+            return await self._answer(request)
+        while (claim := self.cache.claim(request)) is Claim.BUSY:
+            await asyncio.sleep(CLAIM_POLL_S)
+        if isinstance(claim, Completion):
+            self.totals.cache_hits += 1
+            self.totals.saved_cost_usd += claim.cost_usd
+            return claim
+        self.totals.cache_misses += 1
+        try:
+            completion = await self._answer(request)
+        except BaseException:
+            self.cache.release(request)
+            raise
+        self.cache.put(request, completion)
         return completion
 
     @abc.abstractmethod
@@ -179,11 +196,13 @@ class LiteLLMBackend(Backend):
         self.backoff_s = backoff_s
         self.totals = UsageTotals()
         self._limit: tuple[asyncio.AbstractEventLoop, asyncio.Semaphore] | None = None
+        self._keyed: set[str] = set()  # models whose key the environment was found to hold
 
     async def _answer(self, request: Request) -> Completion:
         """A litellm call, retried, within the concurrency limit and the budget."""
         async with self._semaphore():
             self._check_budget()
+            self._check_key(request.model)
             return await self._call_with_retries(request)
 
     def _semaphore(self) -> asyncio.Semaphore:
@@ -200,6 +219,27 @@ class LiteLLMBackend(Backend):
                 "raise llm.max_cost_usd or rerun later (answers so far are cached)"
             )
 
+    def _check_key(self, model: str) -> None:
+        """Stop before the first call of `model` when its provider needs a key the environment lacks (a
+        loopback server needs none): every call would fail, and retrying them would only wait."""
+        if model in self._keyed or self._on_loopback():
+            return
+        litellm = _litellm()
+        missing = litellm.validate_environment(model, api_base=self.api_base).get("missing_keys") or []
+        if missing:
+            provider = litellm.get_llm_provider(model, api_base=self.api_base)[1]
+            anything = " (any value, if the server at llm.api_base needs no key)" if self.api_base else ""
+            raise UsageError(f"no key for {provider}: set {' or '.join(missing)}{anything}")
+        self._keyed.add(model)
+
+    def _refused(self, model: str, status: int, message: str) -> UsageError:
+        """The error for a key the provider refused (401, 403): no retry can fix it."""
+        provider = _litellm().get_llm_provider(model, api_base=self.api_base)[1]
+        return UsageError(
+            f"no valid key for {provider} (the provider answered {status}: {message[:200]}): set "
+            f"{provider.upper()}_API_KEY to a key it accepts"
+        )
+
     async def _call_with_retries(self, request: Request) -> Completion:
         """One call, retried with exponential backoff (or the server's Retry-After) on transient errors."""
         for attempt in itertools.count(1):
@@ -207,6 +247,8 @@ class LiteLLMBackend(Backend):
                 completion = await self._call(request)
             except Exception as error:  # every provider error ends as a retry or a Failure
                 message = redact(f"{type(error).__name__}: {error}")[:500]
+                if getattr(error, "status_code", None) in (401, 403):
+                    raise self._refused(request.model, error.status_code, message) from None
                 if attempt > self.max_retries or not _retryable(error):
                     self.totals.failures += 1
                     log.warning("LLM call to %s failed after %d attempt(s): %s", request.model, attempt, message)
@@ -243,17 +285,19 @@ class LiteLLMBackend(Backend):
         if not texts or not all(texts):
             raise EmptyResponseError(f"the response has {len(texts)} choice(s), some without text")
         return Completion(
-            texts=texts,
+            texts=[redact(text) for text in texts],  # an answer that echoes a key is kept without it
             prompt_tokens=response.usage.prompt_tokens,
             completion_tokens=response.usage.completion_tokens,
             cost_usd=_cost_usd(litellm, response),
         )
 
+    def _on_loopback(self) -> bool:
+        return urlparse(self.api_base or "").hostname in {"127.0.0.1", "localhost", "::1"}
+
     def _loopback_key(self) -> dict[str, str]:
         """A placeholder key for a loopback server when the environment has none (the OpenAI client
         refuses to send without one; the loopback server ignores it)."""
-        host = urlparse(self.api_base or "").hostname
-        if host in {"127.0.0.1", "localhost", "::1"} and not os.environ.get("OPENAI_API_KEY"):
+        if self._on_loopback() and not os.environ.get("OPENAI_API_KEY"):
             return {"api_key": "loopback-no-key"}
         return {}
 

@@ -1,24 +1,30 @@
 """The persistent LLM response cache: one SQLite file that many processes and threads can share.
 
-Each answer is written as it arrives (INSERT OR IGNORE: the first answer to a request stays), so an
-interrupted run loses nothing and a rerun replays it at no cost. The same key names a request to the
-loopback server, which can serve a recorded cache to anyone.
+Each answer is written as it arrives (the first answer to a request stays), so an interrupted run loses
+nothing and a rerun replays it at no cost. A request is claimed before it is asked: a second process (or
+task) asking the same request at the same moment waits for the first one's answer instead of paying for it
+again, and takes the claim over when its owner died. The same key names a request to the loopback server,
+which can serve a recorded cache to anyone.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import socket
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from hplan.errors import UsageError
-from hplan.llm.backends import Completion, Request
+from hplan.errors import HplanError, UsageError
+from hplan.llm.backends import Claim, Completion, Request
 
-_SCHEMA = """
+_SCHEMA = (
+    """
 CREATE TABLE IF NOT EXISTS responses (
     key TEXT PRIMARY KEY,
     model TEXT NOT NULL,
@@ -28,7 +34,23 @@ CREATE TABLE IF NOT EXISTS responses (
     cost_usd REAL NOT NULL,
     paid INTEGER NOT NULL DEFAULT 1  -- how often this request was answered (more than 1: paid twice)
 )
-"""
+""",
+    """
+CREATE TABLE IF NOT EXISTS claims (  -- requests being asked right now, and by whom
+    key TEXT PRIMARY KEY,
+    host TEXT NOT NULL,
+    pid INTEGER NOT NULL,
+    since REAL NOT NULL  -- when it was claimed (seconds since the epoch)
+)
+""",
+)
+# A claim older than this is taken over even when its owner cannot be seen to have died (another host): no
+# call with its retries takes that long.
+CLAIM_TIMEOUT_S = 1800.0
+
+
+class CacheLost(HplanError):
+    """The cache file was deleted or replaced under a running process: what it writes would be lost."""
 
 
 def request_key(request: Request) -> str:
@@ -48,18 +70,56 @@ def request_key(request: Request) -> str:
 
 class ResponseCache:
     """Completions by request key. Sampled requests (temperature > 0) are left out unless `cache_sampled`,
-    since replaying one sample would hide the sampling."""
+    since replaying one sample would hide the sampling. `readonly` opens a recorded cache only to read it
+    (the loopback server's), never changing the file."""
 
-    def __init__(self, path: str | Path, cache_sampled: bool = False):
+    def __init__(self, path: str | Path, cache_sampled: bool = False, readonly: bool = False):
         self.path = Path(path)
         self.cache_sampled = cache_sampled
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        with self._guard():
-            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-            self._db.execute("PRAGMA busy_timeout = 60000")
-            self._db.execute("PRAGMA journal_mode = WAL")
-            self._db.execute(_SCHEMA)
+        self._me = (socket.gethostname(), os.getpid())
+        try:
+            self._db = self._connect_readonly() if readonly else self._connect()
+        except sqlite3.DatabaseError as error:
+            raise self._unreadable(error) from None
+        self._identity = _identity(self.path)
+
+    def _connect(self) -> sqlite3.Connection:
+        """The cache opened to read and write (created when missing), or a clear error for a path that cannot
+        be one: a directory, a read-only file or folder, an unwritable place."""
+        if self.path.is_dir():
+            raise UsageError(f"{self.path} is a directory, not an LLM response cache: set llm.cache_path to a file")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise UsageError(
+                f"cannot create {self.path.parent} ({error.strerror}): set llm.cache_path elsewhere"
+            ) from None
+        writable = os.access(self.path.parent, os.W_OK) and (not self.path.exists() or os.access(self.path, os.W_OK))
+        if not writable:  # checked now, or the run would fail at its first answer
+            raise UsageError(
+                f"{self.path}: the LLM response cache is read-only: make it (and its folder) writable, or set "
+                "llm.cache_path to a writable file"
+            )
+        db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        db.execute("PRAGMA busy_timeout = 60000")
+        db.execute("PRAGMA journal_mode = WAL")
+        for table in _SCHEMA:
+            db.execute(table)
+        return db
+
+    def _connect_readonly(self) -> sqlite3.Connection:
+        """The recorded cache opened read-only; an empty file or another database is refused untouched."""
+        if not self.path.is_file() or self.path.stat().st_size == 0:
+            raise UsageError(
+                f"{self.path}: not a recorded response cache (empty, or not a file): record one with a run that "
+                "sets llm.cache_path"
+            )
+        db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True, check_same_thread=False)
+        if db.execute("SELECT 1 FROM sqlite_master WHERE name = 'responses'").fetchone() is None:
+            db.close()
+            raise UsageError(f"{self.path} is an SQLite file but not an LLM response cache: name one a run recorded")
+        return db
 
     def cacheable(self, request: Request) -> bool:
         """Whether this cache stores and serves `request`."""
@@ -70,24 +130,48 @@ class ResponseCache:
         if not self.cacheable(request):
             return None
         with self._guard():
-            row = self._db.execute(
-                "SELECT texts, prompt_tokens, completion_tokens, cost_usd FROM responses WHERE key = ?",
-                (request_key(request),),
-            ).fetchone()
-        if row is None:
-            return None
-        return Completion(json.loads(row[0]), row[1], row[2], row[3], cached=True)
+            return self._recorded(request_key(request))
+
+    def _recorded(self, key: str) -> Completion | None:
+        row = self._db.execute(
+            "SELECT texts, prompt_tokens, completion_tokens, cost_usd FROM responses WHERE key = ?", (key,)
+        ).fetchone()
+        return None if row is None else Completion(json.loads(row[0]), row[1], row[2], row[3], cached=True)
+
+    def claim(self, request: Request) -> Completion | Claim:
+        """The recorded completion of `request`, else the right to ask it: OURS when this process now holds
+        its claim (a dead owner's, or one older than CLAIM_TIMEOUT_S, is taken over), BUSY while a live one
+        holds it."""
+        if (hit := self.get(request)) is not None:
+            return hit
+        key = request_key(request)
+        with self._transaction():
+            if (hit := self._recorded(key)) is not None:  # answered since the look above
+                return hit
+            owner = self._db.execute("SELECT host, pid, since FROM claims WHERE key = ?", (key,)).fetchone()
+            if owner is not None and _alive(*owner):
+                return Claim.BUSY
+            self._db.execute("INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?)", (key, *self._me, time.time()))
+        return Claim.OURS
+
+    def release(self, request: Request) -> None:
+        """Give up this process's claim on `request` (its call failed): the next asker takes it."""
+        with self._transaction():
+            self._db.execute(
+                "DELETE FROM claims WHERE key = ? AND host = ? AND pid = ?", (request_key(request), *self._me)
+            )
 
     def put(self, request: Request, completion: Completion) -> None:
-        """Record `completion` unless the request is uncacheable; a request recorded already keeps its first
-        answer and counts one more payment."""
+        """Record `completion` and drop the request's claim, unless the request is uncacheable; a request
+        recorded already keeps its first answer and counts one more payment."""
         if not self.cacheable(request):
             return
-        with self._guard():
+        key = request_key(request)
+        with self._transaction():
             self._db.execute(
                 "INSERT INTO responses VALUES (?, ?, ?, ?, ?, ?, 1) ON CONFLICT(key) DO UPDATE SET paid = paid + 1",
                 (
-                    request_key(request),
+                    key,
                     request.model,
                     json.dumps(completion.texts, ensure_ascii=False, allow_nan=False),
                     completion.prompt_tokens,
@@ -95,6 +179,7 @@ class ResponseCache:
                     completion.cost_usd,
                 ),
             )
+            self._db.execute("DELETE FROM claims WHERE key = ?", (key,))
 
     def answers(self) -> dict[str, list[str]]:
         """Every recorded request key and its texts: what the loopback server replays."""
@@ -117,6 +202,25 @@ class ResponseCache:
             self._db.close()
 
     @contextmanager
+    def _transaction(self) -> Iterator[None]:
+        """One write transaction, committed only while the path still names the file this cache opened: a
+        cache deleted or replaced under a run would take every later answer with it."""
+        with self._guard():
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                yield
+                if _identity(self.path) != self._identity:
+                    raise CacheLost(
+                        f"{self.path} was deleted or replaced while this run wrote to it: the answers recorded "
+                        "there are gone, and this run stops so that no more are lost (its finished records are "
+                        "kept); run the same command again to resume with a new cache"
+                    )
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+
+    @contextmanager
     def _guard(self) -> Iterator[None]:
         """Serialise this object's use of its connection, and turn a damaged file into a clear error."""
         with self._lock:
@@ -125,6 +229,35 @@ class ResponseCache:
             except sqlite3.OperationalError:
                 raise
             except sqlite3.DatabaseError as error:
-                raise UsageError(
-                    f"{self.path}: not a readable LLM response cache ({error}); delete the file to start afresh"
-                ) from None
+                raise self._unreadable(error) from None
+
+    def _unreadable(self, error: sqlite3.DatabaseError) -> UsageError:
+        return UsageError(
+            f"{self.path}: not a usable LLM response cache ({error}): move it aside, or set llm.cache_path to "
+            "another file, to start a new cache"
+        )
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    """The device and inode `path` names now (None once it is gone)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _alive(host: str, pid: int, since: float) -> bool:
+    """Whether a claim's owner may still answer it: a process of this host that still runs, or one elsewhere
+    (which cannot be checked) for CLAIM_TIMEOUT_S."""
+    if time.time() - since > CLAIM_TIMEOUT_S:
+        return False
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it runs, under another user
+        return True
+    return True

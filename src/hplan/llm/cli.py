@@ -60,12 +60,12 @@ def serve(
 
 
 def _answers(cache: Path | None) -> dict[str, list[str]]:
-    """The recorded answers of `cache` (none without one)."""
+    """The recorded answers of `cache` (none without one), read without changing the file."""
     if cache is None:
         return {}
-    if not cache.is_file():
+    if not cache.exists():
         raise UsageError(f"{cache}: no such response cache (record one with a run that sets llm.cache_path)")
-    responses = ResponseCache(cache)
+    responses = ResponseCache(cache, readonly=True)
     try:
         return responses.answers()
     finally:

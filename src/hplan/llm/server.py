@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import random
 import socket
 import threading
@@ -26,6 +27,8 @@ from hplan.llm.cache import request_key
 
 log = logging.getLogger(__name__)
 RESET = -1  # `respond`'s status for "drop the connection"
+MAX_BODY_BYTES = 8 * 2**20  # far above any chat request of this project; a larger body is refused (413)
+MAX_N = 128  # the most answers one request may ask for (OpenAI's own bound)
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,8 @@ class LoopbackServer:
         self.counts: Counter[str] = Counter()
         self._rng = random.Random(faults.seed)
         self._lock = threading.Lock()
+        if not 0 <= port <= 65535:
+            raise UsageError(f"port {port} is out of range: pick one from 1 to 65535, or 0 for a free one")
         try:
             self._httpd = ThreadingHTTPServer(("127.0.0.1", port), _handler_for(self))
         except OSError as error:
@@ -114,7 +119,7 @@ class LoopbackServer:
         try:
             payload = json.loads(body)
             request = _request_of(payload)
-        except (ValueError, KeyError, TypeError) as error:
+        except ValueError as error:
             return self._error(400, "invalid_request_error", f"malformed chat request: {error}")
         outcome = self._draw()
         if outcome == "429":
@@ -172,17 +177,43 @@ class LoopbackServer:
         return status, {}, _error_body(kind, message)
 
 
-def _request_of(payload: dict[str, Any]) -> Request:
-    """The `Request` a chat body stands for, with this project's defaults for what it leaves out."""
+def _request_of(payload: Any) -> Request:
+    """The `Request` a chat body stands for, with this project's defaults for what it leaves out; a missing
+    field or one of the wrong type is a ValueError naming it (answered 400)."""
+    if not isinstance(payload, dict):
+        raise ValueError("the body is not a JSON object")
+    messages = payload.get("messages")
     stop = payload.get("stop") or []
+    stop = [stop] if isinstance(stop, str) else stop
+    n = payload.get("n") or 1
+    temperature = payload.get("temperature", 0.0)
+    max_tokens = payload.get("max_tokens") or payload.get("max_completion_tokens") or Request.max_tokens
+    valid = {
+        "model": isinstance(payload.get("model"), str),
+        "messages": isinstance(messages, list)
+        and all(isinstance(m, dict) and isinstance(m.get("role"), str) and isinstance(m.get("content"), str)
+                for m in messages),
+        "n": _count(n) and n <= MAX_N,
+        "temperature": isinstance(temperature, int | float) and not isinstance(temperature, bool)
+        and math.isfinite(temperature),
+        "max_tokens": _count(max_tokens),
+        "stop": isinstance(stop, list) and all(isinstance(x, str) for x in stop),
+    }  # fmt: skip
+    if wrong := [name for name, ok in valid.items() if not ok]:
+        raise ValueError(f"missing or wrong field(s): {', '.join(wrong)} (see OpenAI's chat completions API)")
     return Request(
         model=payload["model"],
-        messages=tuple((m["role"], m["content"]) for m in payload["messages"]),
-        n=payload.get("n") or 1,
-        temperature=payload.get("temperature", 0.0),
-        max_tokens=payload.get("max_tokens") or payload.get("max_completion_tokens") or Request.max_tokens,
-        stop=(stop,) if isinstance(stop, str) else tuple(stop),
+        messages=tuple((m["role"], m["content"]) for m in messages),
+        n=n,
+        temperature=temperature,
+        max_tokens=max_tokens,
+        stop=tuple(stop),
     )
+
+
+def _count(value: Any) -> bool:
+    """Whether `value` is a positive integer (JSON's true is not one)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
 
 
 def _completion_body(model: str, request: Request, texts: list[str]) -> dict[str, Any]:
@@ -223,7 +254,18 @@ def _handler_for(server: LoopbackServer) -> type[BaseHTTPRequestHandler]:
             self._send(200, {}, json.dumps(models).encode())
 
         def do_POST(self) -> None:  # http.server's naming
-            body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
+            length = self.headers.get("Content-Length") or "0"
+            size = int(length) if length.isascii() and length.isdigit() else -1
+            if not 0 <= size <= MAX_BODY_BYTES:
+                self.close_connection = True  # the body stays unread
+                status, kind = (413, "request_too_large") if size > 0 else (400, "invalid_request_error")
+                self._send(
+                    status,
+                    {"Connection": "close"},
+                    _error_body(kind, f"Content-Length {length!r} refused (at most {MAX_BODY_BYTES} bytes)"),
+                )
+                return
+            body = self.rfile.read(size)
             if self.path.rstrip("/") != "/v1/chat/completions":
                 self._send(404, {}, _error_body("not_found_error", f"no route {self.path}"))
                 return

@@ -65,22 +65,25 @@ def episodes(cfg: DictConfig, split: str) -> list[Episode]:
 
 
 def make_pool(cfg: DictConfig) -> Path:
-    """The ground-truth pool, written once per pool config (an existing one of the same config is reused)."""
+    """The ground-truth pool, written once per pool config: a finished one is reused, a stopped one resumed to
+    completion (the draw is seeded, so the resumed pool is the one an uninterrupted run writes)."""
     path = Path(cfg.pool.path)
     head = header("pool", _node(cfg, "pool.per_type", "pool.seed", "executor", "data.split_file"))
-    chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)  # refused before anything is written
-    log = JsonlLog(path, head)
-    if not log.records:
-        executor = ExecutorConfig(**cfg.executor)
-        for e in chosen:
+    chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)
+    log = JsonlLog(path, head, expected=len(chosen))
+    executor = ExecutorConfig(**cfg.executor)
+    for e in chosen:
+        if e.id not in log.done:
             log.append(sample_record(e, Path(cfg.data.root), executor))
     return path
 
 
 def read_records(path: Path, stage: str, make: str) -> list[dict[str, Any]]:
+    """The records of a finished artifact, its header left out; a missing or unfinished one is refused with
+    the command that makes or completes it."""
     if not path.is_file():
         raise UsageError(f"{path} is missing: run `{make}` first (it writes the {stage})")
-    return [r for r in read_jsonl(path) if r.get("kind") != "header"]
+    return read_jsonl(path, make)[1:]
 
 
 def usable(record: dict[str, Any], require_replay: bool) -> bool:
@@ -157,7 +160,7 @@ def collect(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     todo = [by_id[gt[i]["episode_id"]] for i in turns][: cfg.collect.limit]
     ccfg = OmegaConf.merge(cfg, {"planner": {"hindsight": False, "name": "collect"}})
     out = Path(cfg.collect.dir) / "rollouts.jsonl"
-    log = JsonlLog(out, header("collect", _node(ccfg, *RESULT_KEYS)))
+    log = JsonlLog(out, header("collect", _node(ccfg, *RESULT_KEYS)), expected=len(todo))
     models = Models(cfg)
     run_all(ccfg, [e for e in todo if e.id not in log.done], log, models, library(cfg, models, False), True, tick)
     return out
@@ -176,7 +179,12 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     models = Models(cfg)
     root, executor = Path(cfg.data.root), ExecutorConfig(**cfg.executor)
     out = Path(cfg.relabel.path)
-    log = JsonlLog(out, header("relabel", _node(cfg, *RESULT_KEYS, "collect.limit")), key="id")
+    log = JsonlLog(
+        out,
+        header("relabel", _node(cfg, *RESULT_KEYS, "collect.limit")),
+        expected=2 * sum(not r.get("errored") for r in rollouts),
+        key="id",
+    )
     for r in rollouts:
         if r["episode_id"] + "#hindsight" in log.done or r.get("errored"):
             continue
@@ -222,7 +230,7 @@ def evaluate(cfg: DictConfig, split: str, tick: Tick = lambda r: None, retry_err
     eps = eval_episodes(cfg, split)
     out = eval_dir(cfg, split)
     head = eval_header(cfg, split)
-    log = JsonlLog(out / "episodes.jsonl", head)
+    log = JsonlLog(out / "episodes.jsonl", head, expected=len(eps))
     have = latest(log.records)
     done = {i for i, r in have.items() if not (retry_errored and r.get("errored"))}
     for r in have.values():
