@@ -106,3 +106,31 @@ def test_low_inst_llm_planner_shows_step_by_step_instructions(base, prompts):
         shown = [m.count("Step-by-step instructions:") for m in user]
         # every example and the query carry them with the flag, none without
         assert all(n == (len(p.examples) + 1 if flag == "true" else 0) for n, p in zip(shown, prompts, strict=True))
+
+
+def test_concurrent_beam_levels_give_the_records_of_a_sequential_search(base, tmp_path):
+    """The offline answers served over HTTP with latency: one call at a time (a sequential search) and
+    many at once give the same records, and both the offline run's plans."""
+    from hplan.llm.cache import ResponseCache
+    from hplan.llm.offline import VERSION
+    from hplan.llm.server import Faults, LoopbackServer
+
+    common = [*base, "eval.limit=3", f"llm.cache_path={tmp_path / 'offline.sqlite'}"]
+    offline = compose([*common, "planner.name=offline-answers"])
+    pipeline.evaluate(offline, "valid_seen")
+    answers = ResponseCache(tmp_path / "offline.sqlite").answers()
+    runs = {}
+    with LoopbackServer(answers=answers, faults=Faults(latency_s=0.02)) as server:
+        for concurrency in (1, 8):
+            cfg = compose([*common, "llm=openai_compatible", f"llm.api_base={server.base_url}",
+                           f"llm.model=openai/offline-v{VERSION}", f"llm.concurrency={concurrency}",
+                           f"llm.cache_path={tmp_path / f'http-{concurrency}.sqlite'}",
+                           f"planner.name=http-{concurrency}"])  # fmt: skip
+            pipeline.evaluate(cfg, "valid_seen")
+            runs[concurrency] = records(pipeline.eval_dir(cfg, "valid_seen") / "episodes.jsonl")
+    assert [{**r, "planner": ""} for r in runs[1]] == [{**r, "planner": ""} for r in runs[8]]
+    plans = [
+        (r["planning"], r["executed"], r["goal"])
+        for r in records(pipeline.eval_dir(offline, "valid_seen") / "episodes.jsonl")
+    ]
+    assert [(r["planning"], r["executed"], r["goal"]) for r in runs[8]] == plans

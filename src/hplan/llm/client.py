@@ -7,17 +7,20 @@ cache, so that a rerun never pays twice and an offline run can be served to lite
 
 from __future__ import annotations
 
+import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from hplan.llm.backends import Backend, LiteLLMBackend, Request, UsageTotals, check_model
 from hplan.llm.cache import ResponseCache
-from hplan.llm.prompt import Prompt
+from hplan.llm.prompt import ParseError, Prompt
 from hplan.retrieval import Encoder, LegalSpaceMapper, load_encoder
 
+T = TypeVar("T")
 MAX_TOKENS = {
     "adapter": 96,
     "actor": 24,
@@ -37,16 +40,42 @@ class Meter:
     calls: Counter = field(default_factory=Counter)
     prompt_tokens: int = 0
     completion_tokens: int = 0
-    cost_usd: float = 0.0  # what the calls cost when they were made (a cache hit keeps its original cost)
+    costs: list[float] = field(default_factory=list)  # each call's cost when it was made (a cache hit keeps it)
 
     def as_dict(self) -> dict[str, Any]:
-        """Reproducible: the same with a cold or a warm cache (what this run paid is the manifest's)."""
+        """Reproducible: the same with a cold or a warm cache (what this run paid is the manifest's), and
+        whatever order concurrent calls finished in (an exact sum)."""
         return {
             "calls": dict(sorted(self.calls.items())),
             "prompt_tokens": self.prompt_tokens,
             "completion_tokens": self.completion_tokens,
-            "cost_usd": self.cost_usd,
+            "cost_usd": math.fsum(self.costs),
         }
+
+
+class Calls:
+    """The parsed LLM calls of one episode (or one relabeling): each reply goes through its parser, and a
+    reply no parser accepts is kept (role, raw text, error) in the order the calls were made, whatever
+    order concurrent calls finish in."""
+
+    def __init__(self, llm: LLM):
+        self.llm = llm
+        self.meter = Meter()
+        self._failures: list[dict[str, str] | None] = []
+
+    async def ask(self, prompt: Prompt, parse: Callable[[str], T], fallback: T) -> T:
+        slot = len(self._failures)
+        self._failures.append(None)  # the call's place, taken before it awaits
+        text = await self.llm.ask(prompt, self.meter)
+        try:
+            return parse(text)
+        except ParseError as exc:
+            self._failures[slot] = {"role": prompt.role, "raw": text, "error": str(exc)}
+            return fallback
+
+    @property
+    def parse_failures(self) -> list[dict[str, str]]:
+        return [f for f in self._failures if f is not None]
 
 
 class LLM:
@@ -68,7 +97,7 @@ class LLM:
         meter.calls[prompt.role] += 1
         meter.prompt_tokens += completion.prompt_tokens
         meter.completion_tokens += completion.completion_tokens
-        meter.cost_usd += completion.cost_usd
+        meter.costs.append(completion.cost_usd)
         return completion.texts[0]
 
 

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -22,9 +23,8 @@ from hplan.alfred.goals import goal_conditions
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import STOP, Subgoal, belief
 from hplan.alfred.vocab import ACTIONS, OBJECT_TYPES
-from hplan.llm.client import LLM, Meter
+from hplan.llm.client import LLM, Calls, Meter
 from hplan.llm.prompt import (
-    ParseError,
     Prompt,
     Sample,
     Step,
@@ -70,7 +70,7 @@ class Node:
 
 
 class Planner:
-    """Builds the prompts of one episode and reads the replies; counts parse failures with the raw text."""
+    """Builds the prompts of one episode and reads the replies (`Calls` keeps the unparsable ones)."""
 
     def __init__(
         self,
@@ -82,12 +82,10 @@ class Planner:
         leave_out: bool = False,
     ):
         self.cfg = cfg
-        self.llm = llm
+        self.calls = Calls(llm)
         self.mapper = mapper
         self.library = library
         self.episode = episode
-        self.meter = Meter()
-        self.parse_failures: list[dict[str, str]] = []
         exclude = episode.trial.task if leave_out else None
         task = episode.task_desc
         self.task = task
@@ -97,19 +95,11 @@ class Planner:
         critics = library.hind_critic if cfg.hindsight else library.gt_critic
         self.critic_examples = critics.nearest(task, cfg.k_critic, exclude)
 
-    def _failed(self, role: str, text: str, error: Exception) -> None:
-        self.parse_failures.append({"role": role, "raw": text, "error": str(error)})
-
     async def adapt(self, seen: tuple[str, ...]) -> PddlArgs | None:
         if not self.cfg.adapter:
             return None
         prompt = Prompt("adapter", self.adapter_examples, Sample(self.task, seen))
-        text = await self.llm.ask(prompt, self.meter)
-        try:
-            return parse_pddl(text)
-        except ParseError as exc:
-            self._failed("adapter", text, exc)
-            return PddlArgs()
+        return await self.calls.ask(prompt, parse_pddl, PddlArgs())
 
     def _query(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> Sample:
         return Sample(self.task, seen, pddl, steps, state=state_text(steps))
@@ -120,12 +110,7 @@ class Planner:
         if n < 1 or not examples:
             return []
         prompt = Prompt("actor", examples, query, knowledge=self.cfg.adapter, n=n, tags=(tag,))
-        text = await self.llm.ask(prompt, self.meter)
-        try:
-            actions = parse_actions(text, stop_at_stop=False)
-        except ParseError as exc:
-            self._failed("actor", text, exc)
-            return []
+        actions = await self.calls.ask(prompt, lambda t: parse_actions(t, stop_at_stop=False), [])
         return list(dict.fromkeys(legal(self.mapper, g, query.seen) for g in actions))[:n]
 
     async def propose(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> list[Subgoal]:
@@ -133,20 +118,17 @@ class Planner:
         query = self._query(pddl, seen, steps)
         w = self.cfg.width
         n_hind = w // 2 if self.cfg.hindsight and self.hind_examples else 0
-        proposals = await self._actor(self.gt_examples, "gt", w - n_hind, query)
-        proposals += await self._actor(self.hind_examples, "hindsight", n_hind, query)
-        return list(dict.fromkeys(proposals))
+        gt, hind = await asyncio.gather(
+            self._actor(self.gt_examples, "gt", w - n_hind, query),
+            self._actor(self.hind_examples, "hindsight", n_hind, query),
+        )
+        return list(dict.fromkeys(gt + hind))
 
     async def value(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> float:
         if not self.critic_examples:
             return 0.0
         prompt = Prompt("critic", self.critic_examples, self._query(pddl, seen, steps), knowledge=self.cfg.adapter)
-        text = await self.llm.ask(prompt, self.meter)
-        try:
-            a, b = parse_value(text)
-        except ParseError as exc:
-            self._failed("critic", text, exc)
-            return 0.0
+        a, b = await self.calls.ask(prompt, parse_value, (0, 1))
         return a / b
 
     async def imagine(
@@ -158,33 +140,34 @@ class Planner:
             return "OK"
         query = replace(self._query(pddl, seen, steps), proposal=action)
         prompt = Prompt("generator", self.gt_examples, query, knowledge=self.cfg.adapter)
-        text = await self.llm.ask(prompt, self.meter)
-        try:
-            return parse_feedback(text)
-        except ParseError as exc:
-            self._failed("generator", text, exc)
-            return "OK"
+        return await self.calls.ask(prompt, parse_feedback, "OK")
 
     async def search(
         self, pddl: PddlArgs | None, seen: tuple[str, ...], history: tuple[Step, ...]
     ) -> tuple[Subgoal, list]:
-        """Beam search over imagined rollouts (the generator predicts success); the first action of the best."""
+        """Beam search over imagined rollouts; the first action of the best. At each depth the proposals of
+        every beam go out together, then the generator's and the critic's calls of all their children
+        (the backend bounds the concurrency); results and their order are those of a sequential search."""
         beam = [Node(history, None, 0.0)]
         trace = []
         for _ in range(self.cfg.depth):
-            children: dict[tuple[Step, ...], Node] = {}
+            growing = [node for node in beam if not node.ended]
+            proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+            pairs = [(node, action) for node, actions in zip(growing, proposals, strict=True) for action in actions]
+            results = await asyncio.gather(*(self.imagine(pddl, seen, node.steps, a) for node, a in pairs))
+            imagined = iter(results)
+            children: dict[tuple[Step, ...], Node | Subgoal] = {}  # in the order a sequential search meets them
             for node in beam:
                 if node.ended:
                     children.setdefault(node.steps, node)
-                    continue
-                for action in await self.propose(pddl, seen, node.steps):
-                    steps = (*node.steps, Step(action, await self.imagine(pddl, seen, node.steps, action)))
-                    if steps not in children:
-                        v = await self.value(pddl, seen, steps)
-                        children[steps] = Node(steps, node.first or action, v)
-            if not children:
+                for action in () if node.ended else proposals[growing.index(node)]:
+                    children.setdefault((*node.steps, Step(action, next(imagined))), node.first or action)
+            new = [steps for steps, c in children.items() if not isinstance(c, Node)]
+            values = dict(zip(new, await asyncio.gather(*(self.value(pddl, seen, st) for st in new)), strict=True))
+            nodes = [c if isinstance(c, Node) else Node(st, c, values[st]) for st, c in children.items()]
+            if not nodes:
                 break
-            ranked = sorted(children.values(), key=lambda n: -n.value)  # stable: earlier proposals win ties
+            ranked = sorted(nodes, key=lambda n: -n.value)  # stable: earlier proposals win ties
             trace.append(
                 [{"rollout": [str(s.subgoal) for s in n.steps[len(history) :]], "value": n.value} for n in ranked]
             )
@@ -197,12 +180,8 @@ class Planner:
         examples = self.library.gt.nearest(self.task, self.cfg.k_actor)
         query = Sample(self.task, seen, None, history, instructions=self.episode.high_descs)
         prompt = Prompt("plan", examples, query, knowledge=False, instructions=self.cfg.step_instructions)
-        text = await self.llm.ask(prompt, self.meter)
-        try:
-            return [legal(self.mapper, g, seen) for g in parse_actions(text)]
-        except ParseError as exc:
-            self._failed("plan", text, exc)
-            return [STOP]
+        plan = await self.calls.ask(prompt, parse_actions, [STOP])
+        return [legal(self.mapper, g, seen) for g in plan]
 
 
 async def run_episode(
@@ -257,8 +236,8 @@ async def run_episode(
         "failed_actions": ex.fails,
         "end_reason": ex.end_reason or "planning_cap",
         "expert_len": episode.trial.low_len,
-        "llm": planner.meter.as_dict() if planner else Meter().as_dict(),
-        "parse_failures": planner.parse_failures if planner else [],
+        "llm": planner.calls.meter.as_dict() if planner else Meter().as_dict(),
+        "parse_failures": planner.calls.parse_failures if planner else [],
     }
 
 

@@ -25,8 +25,8 @@ from hplan.alfred.goals import goal_conditions
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import STOP, Subgoal
 from hplan.config import ExecutorConfig
-from hplan.llm.client import LLM, Meter
-from hplan.llm.prompt import ParseError, Prompt, Sample, Step, parse_actions, parse_critic, parse_think
+from hplan.llm.client import LLM, Calls
+from hplan.llm.prompt import Prompt, Sample, Step, parse_actions, parse_critic, parse_think
 from hplan.planner.agents import legal
 from hplan.retrieval import LegalSpaceMapper
 from hplan.sim.executor import start_episode
@@ -65,23 +65,13 @@ async def relabel(
     truth = tuple(Subgoal.parse(s["subgoal"]) for s in sample["steps"])
     attempt = attempt_of(rollout)
     query = Sample(pddl.task_text(), steps=attempt, truth=truth)
-    meter = Meter()
-    failures: list[dict[str, str]] = []
-
-    async def ask(prompt: Prompt, parse: Any, fallback: Any) -> Any:
-        text = await llm.ask(prompt, meter)
-        try:
-            return parse(text)
-        except ParseError as exc:
-            failures.append({"role": prompt.role, "raw": text, "error": str(exc)})
-            return fallback
-
-    think = await ask(Prompt("think", (), query), parse_think, "")
-    completion = await ask(Prompt("completion", (), replace(query, think=think)), parse_actions, [STOP])
+    calls = Calls(llm)
+    think = await calls.ask(Prompt("think", (), query), parse_think, "")
+    completion = await calls.ask(Prompt("completion", (), replace(query, think=think)), parse_actions, [STOP])
     completion = [legal(mapper, g, tuple(sample["seen"])) for g in completion]
     if completion[-1].action != "Stop":
         completion.append(STOP)
-    critic = await ask(Prompt("critic_relabel", (), query), parse_critic, "")
+    critic = await calls.ask(Prompt("critic_relabel", (), query), parse_critic, "")
     body = [st.subgoal for st in attempt]
     base = {
         "source": "hindsight",
@@ -102,8 +92,8 @@ async def relabel(
             "completion": [str(g) for g in completion],
             "steps": as_steps + [{"subgoal": str(g), "feedback": "OK"} for g in completion],
             "check": replay(episode, root, executor, body + completion),
-            "llm": meter.as_dict(),
-            "parse_failures": failures,
+            "llm": calls.meter.as_dict(),
+            "parse_failures": calls.parse_failures,
         },
         {"kind": "critic", "id": episode.id + "#critic", **base, "steps": as_steps, "critic": critic},
     ]
