@@ -322,7 +322,7 @@ def trial_problems(data: Any) -> list[str]:
 
 def _check_plan(c: _Checker, plan: dict) -> None:
     if "low_actions" in plan and plan["low_actions"] == []:
-        c.problems.append("plan.low_actions is empty (the expert's plan has no step)")
+        c.problems.append("plan.low_actions is empty: the expert's plan has no step")
     for where, step in c.items(plan, "plan", "low_actions", dict):
         api = c.field(step, where, "api_action", dict)
         action = None if api is None else c.field(api, f"{where}.api_action", "action", str)
