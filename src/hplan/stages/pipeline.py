@@ -25,6 +25,7 @@ from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.artifacts import JsonlLog, header, read_jsonl, run_folder, write_json, write_jsonl
 from hplan.config import ExecutorConfig, check_at_most
 from hplan.errors import Interrupted, UsageError
+from hplan.evidence import evidence
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
 from hplan.llm.client import Models, describe
 from hplan.planner import hindsight
@@ -314,6 +315,7 @@ def manifest(models: Models, started: float) -> dict[str, Any]:
 
 
 def eval_metrics(cfg: DictConfig, split: str, records: list[dict], head: dict) -> dict[str, Any]:
+    beyond = evidence(records, episodes(cfg, split))  # intervals, split size, failure categories: hplan.evidence
     errored = [r["episode_id"] for r in records if r.get("errored")]
     records = [r for r in records if not r.get("errored")]
     scores = [
@@ -338,6 +340,7 @@ def eval_metrics(cfg: DictConfig, split: str, records: list[dict], head: dict) -
         "llm": {"backend": llm.backend, "model": llm.model, "description": describe(llm)},
         "executor": dict(cfg.executor),
         **summarize(scores),
+        **beyond,
         "subgoal_length": {t: sum(v) / len(v) for t, v in sorted(lengths.items())},
         "llm_calls": {"per_episode_mean": per_episode, "total": sum(calls.values())},
         "tokens": {
