@@ -18,7 +18,7 @@ import random
 import re
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlparse
 
@@ -47,9 +47,6 @@ class Request:
     temperature: float = 0.0
     max_tokens: int = 256
     stop: tuple[str, ...] = ()
-    # the structured prompt the messages were rendered from: the offline backend reads it; it is never sent,
-    # compared or cached
-    prompt: Any = field(default=None, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
