@@ -4,15 +4,20 @@ injected faults, the cache, the budget, and that an API key never leaks."""
 from __future__ import annotations
 
 import asyncio
+import http.client
 import json
 import signal
 import subprocess
 import sys
+import threading
 import time
+import urllib.error
 import urllib.request
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
+from hplan.errors import UsageError
 from hplan.llm.backends import (
     BudgetExceeded,
     Completion,
@@ -23,7 +28,7 @@ from hplan.llm.backends import (
     redact,
 )
 from hplan.llm.cache import ResponseCache, request_key
-from hplan.llm.server import Faults, LoopbackServer
+from hplan.llm.server import MAX_BODY_BYTES, Faults, LoopbackServer
 
 pytest.importorskip("litellm", reason="the backend tests drive the real litellm client (pip install 'hplan[llm]')")
 
@@ -216,3 +221,121 @@ def test_cli_refuses_a_missing_cache(tmp_path):
     command = [sys.executable, "-c", "from hplan.llm.cli import app; app()", "serve", "--cache", str(tmp_path / "x")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2 and "no such response cache" in done.stderr
+
+
+# --- keys: missing, refused, echoed --------------------------------------------------------------------
+
+
+def test_a_missing_key_stops_before_any_call(monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY")
+    llm = LiteLLMBackend("gpt-4-turbo", max_retries=6, backoff_s=0.001)
+    with pytest.raises(UsageError, match=r"^no key for openai: set OPENAI_API_KEY$"):
+        llm.complete(prompts(1, "gpt-4-turbo")[0])
+    assert llm.totals.retries == 0 and llm.totals.calls == 0
+
+
+class Refusing(BaseHTTPRequestHandler):
+    """A provider that refuses every key with `status`, counting the requests it got."""
+
+    status = 401
+    requests = 0
+
+    def do_POST(self) -> None:  # http.server's naming
+        type(self).requests += 1
+        self.rfile.read(int(self.headers["Content-Length"]))
+        body = json.dumps({"error": {"message": "Incorrect API key provided", "type": "invalid_request_error"}})
+        self.send_response(self.status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body.encode())
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+@pytest.mark.parametrize("status", [401, 403])
+def test_a_refused_key_is_not_retried(status):
+    handler = type("Refusing", (Refusing,), {"status": status, "requests": 0})
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=httpd.serve_forever, daemon=True)
+    thread.start()
+    try:
+        llm = LiteLLMBackend(MODEL, api_base=f"http://127.0.0.1:{httpd.server_address[1]}/v1", max_retries=6)
+        with pytest.raises(UsageError, match=rf"no valid key for openai \(the provider answered {status}") as error:
+            llm.complete(prompts(1)[0])
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+    assert handler.requests == 1 and llm.totals.retries == 0
+    assert "set OPENAI_API_KEY" in str(error.value) and PLANTED not in str(error.value)
+
+
+def test_an_answer_that_echoes_the_key_is_kept_redacted(tmp_path):
+    cache = ResponseCache(tmp_path / "llm.sqlite")
+    with LoopbackServer(fallback=f"Sure. Your key is {PLANTED}, keep it safe.") as srv:
+        completion = backend(srv, cache=cache).complete(prompts(1)[0])
+    cache.close()
+    assert completion.texts == ["Sure. Your key is ***, keep it safe."]
+    stored = b"".join(p.read_bytes() for p in tmp_path.iterdir())  # the cache and its WAL
+    assert PLANTED.encode() not in stored and b"Your key is ***" in stored
+
+
+# --- llm serve: bad requests and bad options -------------------------------------------------------------
+
+
+def test_the_server_refuses_a_body_over_its_cap_without_reading_it():
+    with LoopbackServer(fallback="ok") as srv:
+        conn = http.client.HTTPConnection("127.0.0.1", int(srv.base_url.split(":")[2].split("/")[0]), timeout=10)
+        conn.putrequest("POST", "/v1/chat/completions")
+        conn.putheader("Content-Type", "application/json")
+        conn.putheader("Content-Length", str(MAX_BODY_BYTES + 1))
+        conn.endheaders()  # and no body: a server that waits for it hangs
+        response = conn.getresponse()
+        assert response.status == 413 and b"at most" in response.read()
+        conn.close()
+
+
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        ({"n": "2"}, "n"),
+        ({"n": 10**9}, "n"),
+        ({"temperature": "hot"}, "temperature"),
+        ({"model": 5}, "model"),
+        ({"messages": [{"role": "user", "content": 5}]}, "messages"),
+        ({"messages": "hi"}, "messages"),
+        ({"max_tokens": True}, "max_tokens"),
+        ({"stop": [1]}, "stop"),
+    ],
+)
+def test_the_server_answers_400_for_a_field_of_the_wrong_type(change, field):
+    payload = {"model": "m", "messages": [{"role": "user", "content": "hi"}], **change}
+    with LoopbackServer(fallback="ok") as srv:
+        post = urllib.request.Request(f"{srv.base_url}/chat/completions", json.dumps(payload).encode())
+        with pytest.raises(urllib.error.HTTPError) as error:
+            urllib.request.urlopen(post, timeout=10)
+        assert error.value.code == 400
+        assert field in json.load(error.value)["error"]["message"]
+        with urllib.request.urlopen(f"{srv.base_url}/models", timeout=10) as response:  # and it still serves
+            assert response.status == 200
+
+
+def _serve(*args: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-c", "from hplan.llm.cli import app; app()", "serve", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("port", ["70000", "-1"])
+def test_cli_refuses_a_port_out_of_range(port):
+    done = _serve("--fallback", "ok", "--port", port)
+    assert done.returncode == 2 and f"port {port} is out of range" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_cli_refuses_an_empty_cache_and_leaves_it_empty(tmp_path):
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    done = _serve("--cache", str(empty), "--fallback", "ok")
+    assert done.returncode == 2 and "not a recorded response cache" in done.stderr
+    assert empty.stat().st_size == 0 and sorted(tmp_path.iterdir()) == [empty]

@@ -1,17 +1,23 @@
-"""The SQLite response cache: keys, what is cached, first answer wins, many writers, damaged files."""
+"""The SQLite response cache: keys, what is cached, first answer wins, many writers, claims (a request asked
+twice at once is paid once), damaged, vanished and read-only files."""
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import multiprocessing
+import socket
 import sqlite3
+import subprocess
+import sys
 import threading
+import time
 
 import pytest
 
 from hplan.errors import UsageError
-from hplan.llm.backends import Completion, Request
-from hplan.llm.cache import ResponseCache, request_key
+from hplan.llm.backends import Backend, Claim, Completion, Request, UsageTotals
+from hplan.llm.cache import CLAIM_TIMEOUT_S, CacheLost, ResponseCache, request_key
 
 REQUEST = Request("gpt-4-turbo", (("system", "You plan."), ("user", "Put a mug in the sink.")), stop=("\n\n",))
 
@@ -114,3 +120,103 @@ def test_damaged_file_names_the_file_and_the_fix(tmp_path):
     with pytest.raises(UsageError, match=r"llm\.sqlite: not a usable LLM response cache .*move it aside") as error:
         ResponseCache(path)
     assert "delete" not in str(error.value)  # never advise throwing away what may be recorded answers
+
+
+class Gated(Backend):
+    """A backend whose answer waits for `go`; it counts what it was asked and says so on `asked`."""
+
+    def __init__(self, cache: ResponseCache, go: threading.Event, asked: threading.Event):
+        self.cache, self.totals = cache, UsageTotals()
+        self.go, self.asked, self.calls = go, asked, 0
+
+    async def _answer(self, request: Request) -> Completion:
+        self.calls += 1
+        self.asked.set()
+        await asyncio.to_thread(self.go.wait)
+        return answer("the one answer")
+
+
+def test_a_request_asked_twice_at_once_is_paid_once(tmp_path):
+    path = tmp_path / "llm.sqlite"
+    go, first_asked, second_asked = threading.Event(), threading.Event(), threading.Event()
+    first = Gated(ResponseCache(path), go, first_asked)
+    second = Gated(ResponseCache(path), go, second_asked)  # its own connection, as another process has
+    claim = second.cache.claim
+
+    def watched(request: Request) -> Completion | Claim:
+        result = claim(request)
+        if result is Claim.BUSY:
+            second_asked.set()  # it found the request claimed: it waits, paying nothing
+        return result
+
+    second.cache.claim = watched
+    results = {}
+    a = threading.Thread(target=lambda: results.setdefault("first", first.complete(REQUEST)))
+    a.start()
+    assert first_asked.wait(timeout=60)
+    b = threading.Thread(target=lambda: results.setdefault("second", second.complete(REQUEST)))
+    b.start()
+    assert second_asked.wait(timeout=60)  # either it waits on the claim or (the bug) it pays as well
+    go.set()
+    a.join()
+    b.join()
+    assert (first.calls, second.calls) == (1, 0)
+    assert results["second"] == Completion(["the one answer"], 12, 3, 0.01, cached=True)
+    assert ResponseCache(path).paid_twice() == 0
+
+
+def test_a_claim_is_taken_over_only_from_an_owner_that_died_or_ran_out_of_time(tmp_path):
+    path = tmp_path / "llm.sqlite"
+    cache = ResponseCache(path)
+    owner = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
+
+    def plant(host: str, pid: int, since: float) -> None:
+        with sqlite3.connect(path) as db:
+            db.execute("INSERT OR REPLACE INTO claims VALUES (?, ?, ?, ?)", (request_key(REQUEST), host, pid, since))
+
+    plant(socket.gethostname(), owner.pid, time.time())
+    assert cache.claim(REQUEST) is Claim.BUSY  # a live process asks it
+    owner.stdin.close()
+    owner.wait()
+    assert cache.claim(REQUEST) is Claim.OURS  # its owner died: taken over
+    plant("elsewhere", 1, time.time())
+    assert cache.claim(REQUEST) is Claim.BUSY  # another host's owner cannot be checked: it is given time
+    plant("elsewhere", 1, time.time() - CLAIM_TIMEOUT_S - 1)
+    assert cache.claim(REQUEST) is Claim.OURS
+    cache.put(REQUEST, answer("x"))
+    assert cache.claim(REQUEST).texts == ["x"]
+
+
+@pytest.mark.parametrize("how", ["deleted", "replaced"])
+def test_a_cache_deleted_or_replaced_under_a_run_stops_its_next_write(tmp_path, how):
+    path = tmp_path / "llm.sqlite"
+    cache = ResponseCache(path)
+    cache.put(REQUEST, answer("recorded"))
+    path.unlink()
+    if how == "replaced":
+        ResponseCache(path).close()
+    with pytest.raises(CacheLost, match=rf"{path} was deleted or replaced while this run wrote to it"):
+        cache.put(Request("m", (("user", "next"),)), answer("would go nowhere"))
+    assert CacheLost.exit_code == 1
+
+
+def test_a_recorded_cache_is_read_without_changing_it(tmp_path):
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    with pytest.raises(UsageError, match="not a recorded response cache"):
+        ResponseCache(empty, readonly=True)
+    assert empty.stat().st_size == 0
+    other = tmp_path / "other.sqlite"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE x (y)")
+    with pytest.raises(UsageError, match="not an LLM response cache"):
+        ResponseCache(other, readonly=True)
+    recorded = tmp_path / "llm.sqlite"
+    writer = ResponseCache(recorded)
+    writer.put(REQUEST, answer("kept"))
+    writer.close()
+    before = recorded.read_bytes()
+    reader = ResponseCache(recorded, readonly=True)
+    assert reader.answers() == {request_key(REQUEST): ["kept"]}
+    reader.close()
+    assert recorded.read_bytes() == before

@@ -283,3 +283,13 @@ class read_only:
         if os.geteuid() == 0:
             subprocess.run(["chattr", "-i", str(self.path)])
         self.path.chmod(0o644)
+
+
+def test_an_eval_without_its_key_stops_at_once(work, tmp_path):
+    _, common = work
+    args = ["eval", "--limit", "2", *common, "planner=llm_planner", "llm=gpt-4-turbo",
+            f"llm.cache_path={tmp_path / 'llm.sqlite'}", f"eval.dir={tmp_path}"]  # fmt: skip
+    result = runner.invoke(app, args, env={"OPENAI_API_KEY": None})
+    assert result.exit_code == 2, result.output
+    assert "no key for openai: set OPENAI_API_KEY" in result.output
+    assert count_lines(tmp_path / "llm_planner-valid_unseen" / "episodes.jsonl") == 1  # no episode recorded

@@ -203,18 +203,12 @@ class ResponseCache:
 
     @contextmanager
     def _transaction(self) -> Iterator[None]:
-        """One write transaction, committed only while the path still names the file this cache opened: a
-        cache deleted or replaced under a run would take every later answer with it."""
+        """One write transaction, committed only while the path still names the file this cache opened."""
         with self._guard():
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 yield
-                if _identity(self.path) != self._identity:
-                    raise CacheLost(
-                        f"{self.path} was deleted or replaced while this run wrote to it: the answers recorded "
-                        "there are gone, and this run stops so that no more are lost (its finished records are "
-                        "kept); run the same command again to resume with a new cache"
-                    )
+                self._check_file()
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
@@ -226,10 +220,21 @@ class ResponseCache:
         with self._lock:
             try:
                 yield
-            except sqlite3.OperationalError:
-                raise
             except sqlite3.DatabaseError as error:
+                self._check_file()  # a file replaced under the connection fails in odd ways: say what happened
+                if isinstance(error, sqlite3.OperationalError):
+                    raise
                 raise self._unreadable(error) from None
+
+    def _check_file(self) -> None:
+        """Stop once the path no longer names the file this cache opened: a cache deleted or replaced under a
+        run would take every later answer with it."""
+        if _identity(self.path) != self._identity:
+            raise CacheLost(
+                f"{self.path} was deleted or replaced while this run wrote to it: the answers recorded there "
+                "are gone, and this run stops so that no more are lost (its finished records are kept); run "
+                "the same command again to resume with a new cache"
+            )
 
     def _unreadable(self, error: sqlite3.DatabaseError) -> UsageError:
         return UsageError(
