@@ -290,6 +290,22 @@ def sweep(ctx: typer.Context) -> None:
     run_sweep(list(ctx.args))
 
 
+@app.command()
+@reports_errors
+def compare(
+    run_a: Path = typer.Argument(..., help="A run folder (e.g. runs/eval/offline/seed0/hindsight-valid_seen)."),
+    run_b: Path = typer.Argument(..., help="The run folder to compare it with."),
+    intersect: bool = typer.Option(False, help="Compare runs over different episodes on those both ran."),
+) -> None:
+    """A against B on the same episodes, paired: SR and GC differences with intervals, McNemar, wins each way."""
+    from hplan import compare as c
+
+    result = c.compare(c.load(run_a), c.load(run_b), intersect)
+    console.print(c.table(result))
+    for line in c.notes(result):
+        console.print(line, highlight=False, soft_wrap=True)
+
+
 @app.command(context_settings=EXTRA)
 @reports_errors
 def tables(

@@ -14,7 +14,7 @@ binomial test on the discordant pairs)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from math import comb
 from typing import Any
@@ -161,6 +161,8 @@ class Paired:
     intervals, the McNemar p-value on success and the counts of each outcome pair."""
 
     episodes: int
+    sr_a: float | None
+    sr_b: float | None
     sr_diff: float | None
     sr_ci: list[float] | None
     gc_diff: float | None
@@ -198,25 +200,15 @@ def paired(a: Outcomes, b: Outcomes) -> Paired:
     }
     p = mcnemar(counts["a_only"], counts["b_only"])
     if not len(a):
-        return Paired(0, None, None, None, None, p, **counts)
+        return Paired(0, None, None, None, None, None, None, p, **counts)
     (num_a, den_a), (num_b, den_b) = a.parts(), b.parts()
     cols = [0, 1]  # SR, GC
     point = num_a[:, cols].sum(0) / den_a[:, cols].sum(0) - num_b[:, cols].sum(0) / den_b[:, cols].sum(0)
     index, draws = trial_counts(a.trial)
     diff = _ratios(draws, index, num_a[:, cols], den_a[:, cols]) - _ratios(draws, index, num_b[:, cols], den_b[:, cols])
     sr_ci, gc_ci = _percentiles(diff)
-    return Paired(len(a), float(point[0]), sr_ci, float(point[1]), gc_ci, p, **counts)
-
-
-def align(
-    a: Iterable[Mapping[str, Any]], b: Iterable[Mapping[str, Any]]
-) -> tuple[list[Mapping[str, Any]], list[Mapping[str, Any]], set[str], set[str]]:
-    """The records of the episodes both runs completed (errored ones are no outcome), in A's order, and the
-    ids only A or only B has."""
-    by_a = {r["episode_id"]: r for r in a if not r.get("errored")}
-    by_b = {r["episode_id"]: r for r in b if not r.get("errored")}
-    common = [i for i in by_a if i in by_b]
-    return [by_a[i] for i in common], [by_b[i] for i in common], set(by_a) - set(by_b), set(by_b) - set(by_a)
+    sr_a, sr_b = float(a.success.mean()), float(b.success.mean())
+    return Paired(len(a), sr_a, sr_b, float(point[0]), sr_ci, float(point[1]), gc_ci, p, **counts)
 
 
 def compare_records(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, Paired]:
