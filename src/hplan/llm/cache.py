@@ -145,7 +145,7 @@ class ResponseCache:
         if (hit := self.get(request)) is not None:
             return hit
         key = request_key(request)
-        with self._transaction():
+        with self._transaction(durable=False):
             if (hit := self._recorded(key)) is not None:  # answered since the look above
                 return hit
             owner = self._db.execute("SELECT host, pid, since FROM claims WHERE key = ?", (key,)).fetchone()
@@ -156,7 +156,7 @@ class ResponseCache:
 
     def release(self, request: Request) -> None:
         """Give up this process's claim on `request` (its call failed): the next asker takes it."""
-        with self._transaction():
+        with self._transaction(durable=False):
             self._db.execute(
                 "DELETE FROM claims WHERE key = ? AND host = ? AND pid = ?", (request_key(request), *self._me)
             )
@@ -202,9 +202,12 @@ class ResponseCache:
             self._db.close()
 
     @contextmanager
-    def _transaction(self) -> Iterator[None]:
-        """One write transaction, committed only while the path still names the file this cache opened."""
+    def _transaction(self, durable: bool = True) -> Iterator[None]:
+        """One write transaction, committed only while the path still names the file this cache opened, and
+        synced to disk when `durable` (an answer; a claim lost to a power cut costs nothing, so claiming
+        costs no sync)."""
         with self._guard():
+            self._db.execute(f"PRAGMA synchronous = {'FULL' if durable else 'NORMAL'}")
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 yield
