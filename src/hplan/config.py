@@ -24,7 +24,7 @@ from omegaconf.errors import OmegaConfBaseException
 from hplan.errors import UsageError
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
-CONF_DIR = PROJECT_ROOT / "conf"
+CONF_DIR = Path(__file__).resolve().parent / "conf"
 
 
 @dataclass
