@@ -1,0 +1,146 @@
+"""Scale-out on a real SLURM cluster (issue 14): the one-node cluster of scripts/slurm-up (munged, slurmctld,
+slurmd) runs the sharded sweep a user types, through Hydra's submitit launcher and conf/hydra/launcher/slurm.yaml.
+The merged run is byte-identical to the same eval in one process, the two jobs share one response cache without
+paying a request twice, and a job killed with scancel part way resumes when the sweep is run again."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from hplan.config import PROJECT_ROOT
+from hplan.llm.cache import ResponseCache
+
+pytestmark = [pytest.mark.slow, pytest.mark.slurm]
+
+SCRIPTS = PROJECT_ROOT / "scripts"
+LIMIT, SHARDS = 6, 2  # 3 episodes a shard: the kill lands after the first
+EVENT_S = 900  # the bound on any one wait below: a failure past it, never a pause
+
+
+def _missing() -> list[str]:
+    """What the cluster test needs that this machine lacks."""
+    missing = [cmd for cmd in ("munged", "mungekey", "slurmctld", "slurmd", "sbatch") if shutil.which(cmd) is None]
+    if importlib.util.find_spec("hydra_plugins.hydra_submitit_launcher") is None:
+        missing.append("hydra-submitit-launcher (pip install -e '.[test]')")
+    if os.geteuid() != 0:
+        missing.append("root (the one-node cluster runs its daemons as root)")
+    return missing
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
+    """A one-node cluster started with scripts/slurm-up and stopped with scripts/slurm-down: the environment
+    (SLURM_CONF) that points SLURM's commands at it."""
+    if missing := _missing():
+        reason = f"the SLURM test needs {', '.join(missing)} (apt-get install -y slurm-wlm munge)"
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{reason}: .ci/run installs them")
+        pytest.skip(reason)
+    state = tmp_path_factory.mktemp("slurm")
+    up = subprocess.run([SCRIPTS / "slurm-up", state], capture_output=True, text=True, timeout=EVENT_S)
+    assert up.returncode == 0, up.stderr
+    assert up.stdout.strip() == f"export SLURM_CONF={state / 'slurm.conf'}"
+    try:
+        yield {**os.environ, "SLURM_CONF": str(state / "slurm.conf")}
+    finally:
+        down = subprocess.run([SCRIPTS / "slurm-down", state], capture_output=True, text=True, timeout=EVENT_S)
+        assert down.returncode == 0, down.stderr
+
+
+def _hplan(env: dict[str, str], cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """`hplan ARGS` as a user types it, in `cwd`."""
+    return subprocess.run(
+        [sys.executable, "-m", "hplan", *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=EVENT_S
+    )
+
+
+def _wait(what: str, done: Callable[[], bool]) -> None:
+    """Poll for an event; fail, naming it, if it has not happened within EVENT_S."""
+    deadline = time.monotonic() + EVENT_S
+    while not done():
+        assert time.monotonic() < deadline, f"no {what} within {EVENT_S}s"
+        time.sleep(0.2)
+
+
+def _finished(log: Path) -> int:
+    """How many whole records an episodes.jsonl holds (its header and a line being written left out)."""
+    return max(log.read_bytes().count(b"\n") - 1, 0) if log.is_file() else 0
+
+
+def _jobs(env: dict[str, str]) -> list[str]:
+    """The ids of the cluster's jobs, array tasks as ARRAY_TASK (e.g. 3_0)."""
+    return subprocess.run(
+        ["squeue", "-h", "-r", "-o", "%i"], env=env, capture_output=True, text=True, check=True
+    ).stdout.split()
+
+
+def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
+    cluster, alfred_root, cache_dir, tmp_path
+):
+    data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
+            f"pool.path={tmp_path / 'gt.jsonl'}", "planner=no_hindsight"]  # fmt: skip
+    made = _hplan(cluster, tmp_path, "pool", *data)
+    assert made.returncode == 0, made.stderr
+
+    one = [*data, f"runs_dir={tmp_path / 'one'}", f"llm.cache_path={tmp_path / 'one.sqlite'}"]
+    started = time.monotonic()
+    alone = _hplan(cluster, tmp_path, "eval", "--split", "valid_unseen", "--limit", str(LIMIT), *one)
+    print(f"one process: {time.monotonic() - started:.1f}s for {LIMIT} episodes")
+    assert alone.returncode == 0, alone.stderr
+
+    # one episode at a time in each job, so that the kill lands between the first and the last record
+    runs, cache = tmp_path / "sweep", tmp_path / "sweep.sqlite"
+    sharded = [*data, f"runs_dir={runs}", f"llm.cache_path={cache}", f"eval.limit={LIMIT}", "eval.concurrency=1"]
+    sweep = ["sweep", "hydra/launcher=slurm", f"eval.num_shards={SHARDS}", "eval.shard=0,1", *sharded]
+    shard0, shard1 = (runs / "eval" / "offline" / f"no_hindsight-valid_unseen-shard{i}of2" for i in (0, 1))
+    with (tmp_path / "sweep-1.log").open("w") as out:
+        first = subprocess.Popen(
+            [sys.executable, "-m", "hplan", *sweep], env=cluster, cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT
+        )
+        try:
+            _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1)
+            job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
+            subprocess.run(["scancel", job], env=cluster, check=True)
+            _wait(f"end of the cancelled job {job}", lambda: job not in _jobs(cluster))
+            _wait("end of shard 1's job", lambda: not _jobs(cluster))
+            # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits on
+            # it until stopped, as a user stops it with Ctrl-C
+            first.send_signal(signal.SIGINT)
+            first.wait(timeout=EVENT_S)
+        finally:
+            first.kill()
+    killed_at = _finished(shard0 / "episodes.jsonl")
+    assert 1 <= killed_at < LIMIT // SHARDS, f"the kill did not land part way ({killed_at} records)"
+    assert first.returncode != 0
+    assert _finished(shard1 / "episodes.jsonl") == LIMIT // SHARDS
+
+    started = time.monotonic()
+    again = _hplan(cluster, tmp_path, *sweep)
+    print(f"sweep rerun: {time.monotonic() - started:.1f}s, resuming shard 0 from {killed_at} records")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert _finished(shard0 / "episodes.jsonl") == LIMIT // SHARDS
+    merged = _hplan(cluster, tmp_path, "merge", "--split", "valid_unseen", f"eval.num_shards={SHARDS}", *sharded)
+    assert merged.returncode == 0, merged.stderr
+
+    for name in ("episodes.jsonl", "metrics.json"):
+        whole = (tmp_path / "one" / "eval" / "offline" / "no_hindsight-valid_unseen" / name).read_bytes()
+        assert (runs / "eval" / "offline" / "no_hindsight-valid_unseen" / name).read_bytes() == whole, name
+
+    # both jobs (and the resumed one) recorded into one cache exactly the requests one process asks, each paid once
+    shared, alone_cache = ResponseCache(cache), ResponseCache(tmp_path / "one.sqlite")
+    try:
+        assert set(shared.answers()) == set(alone_cache.answers())
+        assert shared.paid_twice() == 0
+    finally:
+        shared.close()
+        alone_cache.close()
