@@ -34,7 +34,9 @@ from hplan.errors import UsageError
 
 
 def git_commit() -> str:
-    """The project's commit, or "unknown" outside a git checkout."""
+    """The project's commit, or "unknown" outside a git checkout (hplan installed from a wheel)."""
+    if PROJECT_ROOT is None:
+        return "unknown"
     try:
         out = subprocess.run(
             ["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short", "HEAD"],

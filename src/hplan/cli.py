@@ -1,32 +1,55 @@
-"""The `hplan` command line. Each command composes the Hydra config from conf/ with the overrides given
-after its options (`hplan replay --split valid_seen executor.max_fails=5`) and calls one stage."""
+"""The `hplan` command line. Each command composes the Hydra config from the package's conf/ with the
+overrides given after its options (`hplan replay --split valid_seen executor.max_fails=5`) and calls one
+stage, in the workspace (`--workdir`, $HPLAN_HOME, else the current folder). `hplan config groups` and `hplan
+config show` show the configuration itself."""
 
 from __future__ import annotations
 
+import os
 import shlex
 import sys
 from collections.abc import Callable
-from functools import wraps
+from functools import partial, wraps
 from pathlib import Path
 from typing import Any
 
 import typer
+from omegaconf import OmegaConf
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from typer.core import TyperCommand
 
+from hplan import __version__
 from hplan.alfred.dataset import Episode, check_split, config_episodes, read_split_file
 from hplan.alfred.stats import split_stats
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.config import compose
+from hplan.config import compose, config_groups, workspace
 from hplan.errors import HplanError, Interrupted, UsageError
 from hplan.llm.backends import BudgetExceeded
 from hplan.llm.cli import app as llm_app
 
-EXTRA = {"allow_extra_args": True, "ignore_unknown_options": True}
-app = typer.Typer(help="The Hindsight Planner on ALFRED.", no_args_is_help=True, add_completion=False)
+
+class OverridesCommand(TyperCommand):
+    """A command that takes Hydra overrides (`key=value` words) after its options: its usage line says so.
+    Only the overrides are extra arguments, so a mistyped option is "No such option", not an override."""
+
+    def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
+        return [*super().collect_usage_pieces(ctx), "[OVERRIDES]..."]
+
+
+OVERRIDES: dict[str, Any] = {
+    "cls": OverridesCommand,
+    "context_settings": {"allow_extra_args": True},
+    "epilog": "OVERRIDES are Hydra's key=value words, e.g. planner=no_adapter llm=gpt-4-turbo executor.max_fails=5: "
+    "`hplan config groups` lists the groups (planner=, llm=, ...) and their options, `hplan config show "
+    "[OVERRIDES]` prints the config they make.",
+}
+app = typer.Typer(help="The Hindsight Planner on ALFRED.", no_args_is_help=True)
 data_app = typer.Typer(help="ALFRED's data: statistics and validation.", no_args_is_help=True)
+config_app = typer.Typer(help="The configuration: groups, options and the composed config.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
+app.add_typer(config_app, name="config")
 app.add_typer(llm_app, name="llm")
 console = Console()
 errors = Console(stderr=True)
@@ -92,7 +115,33 @@ def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     return table
 
 
-@app.command(context_settings=EXTRA)
+def _print_version(value: bool) -> None:
+    if value:
+        console.print(f"hplan {__version__}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+@reports_errors
+def main(
+    ctx: typer.Context,
+    workdir: Path = typer.Option(
+        None,
+        help="The workspace: data/ and runs/ go in it and every relative path is read under it "
+        "(default: $HPLAN_HOME, else the current folder).",
+        show_default=False,
+    ),
+    version: bool = typer.Option(
+        False, "--version", callback=_print_version, is_eager=True, help="Print hplan's version and exit."
+    ),
+) -> None:
+    """Run the command in the workspace, and return to the folder it started in after it (so that the CLI
+    leaves a Python process that calls it as it was)."""
+    ctx.call_on_close(partial(os.chdir, os.getcwd()))
+    os.chdir(workspace(workdir))
+
+
+@app.command(**OVERRIDES)
 @reports_errors
 def replay(
     ctx: typer.Context,
@@ -121,7 +170,7 @@ def replay(
     console.print(f"wrote {out}/episodes.jsonl and metrics.json")
 
 
-@data_app.command("stats", context_settings=EXTRA)
+@data_app.command("stats", **OVERRIDES)
 @reports_errors
 def data_stats(ctx: typer.Context, split: str = typer.Option("valid_seen", help="A split of the split file.")) -> None:
     """Episodes, trials and scenes per task type, and the expert's mean sub-goal lengths (Table 4)."""
@@ -142,7 +191,7 @@ def data_stats(ctx: typer.Context, split: str = typer.Option("valid_seen", help=
     console.print(table)
 
 
-@data_app.command("check", context_settings=EXTRA)
+@data_app.command("check", **OVERRIDES)
 @reports_errors
 def data_check(
     ctx: typer.Context,
@@ -161,6 +210,27 @@ def data_check(
         console.print(f"[bold red]{problems} problem(s)[/] in {', '.join(splits)}")
         raise typer.Exit(1)
     console.print(f"[green]no problems[/] in {', '.join(splits)}")
+
+
+@config_app.command("groups")
+@reports_errors
+def show_groups() -> None:
+    """Each config group a command takes (planner=, llm=, ...) with its options; * marks the default."""
+    rows = config_groups()
+    width = max(len(name) for name, _, _ in rows) + 2
+    for name, options, chosen in rows:
+        marked = ", ".join(f"{o}*" if o == chosen else o for o in options)
+        console.print(f"{name + '=':<{width}}{marked}", highlight=False, soft_wrap=True)
+    console.print("(* the default; a group without one is off unless given)", highlight=False)
+
+
+@config_app.command("show", **OVERRIDES)
+@reports_errors
+def show_config(ctx: typer.Context) -> None:
+    """The config these overrides make, resolved: what a command given them runs with."""
+    cfg = compose(ctx.args)
+    typer.echo(f"# workspace {os.getcwd()}: the relative paths below are read under it")
+    typer.echo(OmegaConf.to_yaml(cfg), nl=False)
 
 
 def _counting_bar(bar: Progress, description: str, total: int, label: str = "SR") -> Callable[[dict[str, Any]], None]:
@@ -182,7 +252,7 @@ def _describe(cfg: Any) -> str:
     return f"planner {cfg.planner.name}, {describe(cfg.llm)}, symbolic executor"
 
 
-@app.command(context_settings=EXTRA)
+@app.command(**OVERRIDES)
 @reports_errors
 def pool(ctx: typer.Context) -> None:
     """Draw the few-shot pool: pool.per_type train trajectories per task type (the paper's 20, 140 in all)."""
@@ -205,21 +275,21 @@ def _over_pool(ctx: typer.Context, stage: str) -> None:
     console.print(f"wrote {out}")
 
 
-@app.command(context_settings=EXTRA)
+@app.command(**OVERRIDES)
 @reports_errors
 def collect(ctx: typer.Context) -> None:
     """Run the planner on the pool tasks (leave-one-out, Actor_gt only): the rollouts to relabel."""
     _over_pool(ctx, "collect")
 
 
-@app.command(context_settings=EXTRA)
+@app.command(**OVERRIDES)
 @reports_errors
 def relabel(ctx: typer.Context) -> None:
     """Relabel the collected rollouts into hindsight samples (Think, completion, critic value; each checked)."""
     _over_pool(ctx, "relabel")
 
 
-@app.command("eval", context_settings=EXTRA)
+@app.command("eval", **OVERRIDES)
 @reports_errors
 def evaluate(
     ctx: typer.Context,
@@ -248,7 +318,7 @@ def evaluate(
     console.print(f"wrote {eval_dir(cfg, split)}/episodes.jsonl and metrics.json")
 
 
-@app.command(context_settings=EXTRA)
+@app.command(**OVERRIDES)
 @reports_errors
 def merge(ctx: typer.Context, split: str = typer.Option(None, help="The split (default: eval.split).")) -> None:
     """Join the shard runs of an eval (eval.num_shards=N) into one run, checking none is missing or doubled."""
@@ -280,7 +350,8 @@ def repair(path: Path = typer.Argument(..., help="A JSONL artifact: a pool, roll
     )
 
 
-@app.command(context_settings={**EXTRA, "help_option_names": []})
+# Hydra's own flags (--help, --cfg job, ...) reach Hydra
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []})
 @reports_errors
 def sweep(ctx: typer.Context) -> None:
     """A Hydra multirun of `hplan eval` (joblib launcher locally, hydra/launcher=slurm on a cluster), e.g.
@@ -306,7 +377,7 @@ def compare(
         console.print(line, highlight=False, soft_wrap=True)
 
 
-@app.command(context_settings=EXTRA)
+@app.command(**OVERRIDES)
 @reports_errors
 def tables(
     ctx: typer.Context,

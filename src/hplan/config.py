@@ -1,7 +1,12 @@
-"""Typed configuration: dataclass schemas in Hydra's ConfigStore, composed from conf/ with user overrides.
+"""Typed configuration: dataclass schemas in Hydra's ConfigStore, composed from the package's conf/ with user
+overrides.
 
 Every command calls `compose(overrides)`; the result is validated (types by OmegaConf, ranges here) and
-read-only before any stage runs, so a bad override fails at once with exit code 2.
+read-only before any stage runs, so a bad override fails at once with exit code 2, with Hydra's whole message
+(the options of a group, the keys of a node).
+
+Paths in the config are relative: they are read under the workspace, the folder hplan runs in (`hplan
+--workdir`, $HPLAN_HOME, else the current one; see `workspace`).
 """
 
 from __future__ import annotations
@@ -9,22 +14,28 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import get_args, get_type_hints
 
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
+from hydra.core.config_loader import ConfigLoader
 from hydra.core.config_store import ConfigStore
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.object_type import ObjectType
 from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
 from hplan.errors import UsageError
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-CONF_DIR = Path(__file__).resolve().parent / "conf"
+PACKAGE_DIR = Path(__file__).resolve().parent
+CONF_DIR = PACKAGE_DIR / "conf"  # package data: an installed wheel holds it too
+# The source checkout hplan runs from (an editable install), or None when it is installed from a wheel: only a
+# checkout has ALFRED's default place beside it and a git commit to record.
+PROJECT_ROOT: Path | None = PACKAGE_DIR.parents[1] if (PACKAGE_DIR.parents[1] / "pyproject.toml").is_file() else None
 
 
 @dataclass
@@ -130,9 +141,24 @@ class Config:
     runs_dir: str = "runs"
 
 
+def default_alfred_root() -> str:
+    """ALFRED's root when $HPLAN_ALFRED_ROOT is unset: ../shared/alfred beside the checkout, or alfred/ in the
+    workspace when hplan is installed from a wheel."""
+    return f"{PROJECT_ROOT}/../shared/alfred" if PROJECT_ROOT else "alfred"
+
+
 ConfigStore.instance().store(name="base_config", node=Config)
-if not OmegaConf.has_resolver("hplan_project_root"):
-    OmegaConf.register_new_resolver("hplan_project_root", lambda: str(PROJECT_ROOT))
+if not OmegaConf.has_resolver("hplan_default_alfred_root"):
+    OmegaConf.register_new_resolver("hplan_default_alfred_root", default_alfred_root)
+
+
+def workspace(workdir: str | Path | None = None) -> Path:
+    """The folder hplan works in, where data/ and runs/ go and every relative path is read: `workdir`, else
+    $HPLAN_HOME, else the current folder. The CLI changes into it; a Python caller may `os.chdir` to it."""
+    path = Path(workdir or os.environ.get("HPLAN_HOME") or ".").expanduser().resolve()
+    if not path.is_dir():
+        raise UsageError(f"workspace {path} is not a folder: create it, or choose another (--workdir or HPLAN_HOME)")
+    return path
 
 
 def compose(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
@@ -143,11 +169,61 @@ def compose(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
             cfg = hydra_compose(config_name="config", overrides=list(overrides))
         OmegaConf.resolve(cfg)
     except (HydraException, OmegaConfBaseException) as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise UsageError(f"invalid configuration override ({first}); see `conf/` for the valid keys") from exc
+        raise UsageError(
+            f"invalid configuration override: {explain(exc)} (see `hplan config groups` and `hplan config show`)"
+        ) from None
     validate(cfg)
     OmegaConf.set_readonly(cfg, True)
     return cfg
+
+
+def explain(exc: HydraException | OmegaConfBaseException) -> str:
+    """Hydra's whole message on one line, a group's options joined by commas, then OmegaConf's reason, and
+    the valid keys of a node that has no such key (Hydra names only the one it could not find)."""
+    parts = [_one_line(str(exc))] if isinstance(exc, HydraException) else []
+    cause = exc if isinstance(exc, OmegaConfBaseException) else exc.__cause__
+    if isinstance(cause, OmegaConfBaseException):
+        parts.append(str(cause).strip().splitlines()[0])
+        if isinstance(cause, ConfigKeyError | ConfigAttributeError) and isinstance(cause.parent_node, DictConfig):
+            parts.append("valid keys: " + ", ".join(str(k) for k in cause.parent_node if k != "hydra"))
+    return "; ".join(p for p in parts if p)
+
+
+def _one_line(message: str) -> str:
+    """Hydra's message without its config search path, its tab-indented lists joined by commas."""
+    out = ""
+    for line in message.split("\nConfig search path:")[0].strip().splitlines():
+        text = line.strip()
+        if not text:
+            continue
+        if line.startswith("\t") and not out.endswith(":"):
+            out += f", {text}"
+        elif out:
+            out += f"{'' if out[-1] in '.:' else '.'} {text}"
+        else:
+            out = text
+    return out
+
+
+def config_groups() -> list[tuple[str, list[str], str | None]]:
+    """Every config group of hplan's conf/ (and hydra/launcher, for sweeps): its name, its options and the
+    one the default config chooses (None: none unless given)."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        loader = GlobalHydra.instance().config_loader()
+        choices = hydra_compose(config_name="config", return_hydra_config=True).hydra.runtime.choices
+        names = [*_subgroups(loader, ""), "hydra/launcher"]
+        return [(name, loader.get_group_options(name), choices.get(name)) for name in names]
+
+
+def _subgroups(loader: ConfigLoader, parent: str) -> list[str]:
+    """The groups under `parent`, depth first, Hydra's own (hydra/...) left out."""
+    out = []
+    for name in loader.get_group_options(parent, results_filter=ObjectType.GROUP):
+        group = f"{parent}/{name}" if parent else name
+        if group != "hydra":
+            out += [group, *_subgroups(loader, group)]
+    return out
 
 
 @dataclass(frozen=True)

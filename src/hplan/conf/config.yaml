@@ -6,11 +6,12 @@ defaults:
   - llm: offline         # offline in-context backend (no LLM) | gpt-4-turbo | openai_compatible
   - planner: hindsight   # hindsight | no_adapter | no_hindsight | llm_planner | open_loop | oracle
   - _self_
-  - optional experiment: null   # e.g. experiment=smoke
+  - experiment: null            # e.g. experiment=smoke (an unknown one is refused, with the options)
 
 data:
-  # ALFRED's root (json_2.1.0/, splits/, layouts/): $HPLAN_ALFRED_ROOT, else ../shared/alfred beside the project.
-  root: ${oc.env:HPLAN_ALFRED_ROOT,${hplan_project_root:}/../shared/alfred}
+  # ALFRED's root (json_2.1.0/, splits/, layouts/): $HPLAN_ALFRED_ROOT, else ../shared/alfred beside the
+  # checkout (installed from a wheel: alfred/ in the workspace).
+  root: ${oc.env:HPLAN_ALFRED_ROOT,${hplan_default_alfred_root:}}
   split_file: splits/oct21.json
   # the per-split index that makes loading fast after the first time
   cache_dir: data/cache
