@@ -10,8 +10,11 @@ HP     := $(BIN)/hplan
 ARGS   := llm=$(LLM) $(EXTRA)
 ABLATIONS := hindsight no_adapter no_hindsight
 BASELINES := hindsight llm_planner open_loop oracle
+SEEDS  ?=
+LIMIT  ?=
+comma  := ,
 
-.PHONY: setup replay stats test quick bench lint pool collect relabel reproduce smoke table2 table3 table4 table5
+.PHONY: setup replay stats test quick bench lint pool collect relabel reproduce smoke table2 table3 table4 table5 robustness evals-of
 
 $(BIN)/hplan: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -50,9 +53,21 @@ table2: relabel  ## SR/GC on both valid splits: hindsight, llm_planner, open_loo
 	$(call evals,$(BASELINES))
 	$(HP) tables --table table2 $(ARGS)
 
-table3: relabel  ## the ablation on both valid splits: base, w/o Adapter, w/o hindsight
+# table3 SEEDS=0,1,2: the ablation once per pool draw (pool, collect, relabel and evals per seed, each in its
+# own eval folder), then one table pooling the seeds with their mean and spread
+table3: relabel  ## the ablation on both valid splits: base, w/o Adapter, w/o hindsight (SEEDS=0,1,2: per pool seed)
+ifeq ($(SEEDS),)
 	$(call evals,$(ABLATIONS))
 	$(HP) tables --table table3 $(ARGS)
+else
+	for seed in $(subst $(comma), ,$(SEEDS)); do \
+	  $(MAKE) relabel EXTRA="pool.seed=$$seed $(EXTRA)" || exit 1; \
+	  $(MAKE) --no-print-directory evals-of PLANNERS="$(ABLATIONS)" EXTRA="pool.seed=$$seed $(EXTRA)" || exit 1; done
+	$(HP) tables --table table3 --seeds $(SEEDS) $(ARGS)
+endif
+
+evals-of:  # the evals of $(PLANNERS) on both valid splits (table3 SEEDS=... runs it once per seed)
+	$(call evals,$(PLANNERS))
 
 table4: relabel  ## average sub-goal length per task type, expert and as planned
 	$(call evals,$(ABLATIONS))
@@ -61,6 +76,9 @@ table4: relabel  ## average sub-goal length per task type, expert and as planned
 table5: relabel  ## SR per task type on valid_seen for the three ablation variants
 	$(call evals,$(ABLATIONS))
 	$(HP) tables --table table5 $(ARGS)
+
+robustness: relabel  ## SR against the executor's failure rate: hindsight, llm_planner, open_loop on $(SPLIT) (LIMIT=N: a quick look)
+	$(HP) robustness --split $(SPLIT) $(if $(LIMIT),--limit $(LIMIT)) $(ARGS)
 
 stats: setup  ## the expert's sub-goal lengths per task type (paper Table 4)
 	$(BIN)/hplan data stats --split valid_seen
@@ -76,6 +94,7 @@ bench: setup  ## speed and memory targets, printed
 	$(BIN)/python benchmarks/bench_llm.py
 	$(BIN)/python benchmarks/bench_robust.py
 	$(BIN)/python benchmarks/bench_adapter.py
+	$(BIN)/python benchmarks/bench_intervals.py
 
 lint: setup
 	$(BIN)/ruff check src tests benchmarks

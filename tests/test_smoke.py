@@ -31,7 +31,9 @@ def test_smoke_experiment_runs_end_to_end(alfred_root, cache_dir, tmp_path):
             result = runner.invoke(app, ["eval", "--split", split, f"planner={planner}", *common])
             assert result.exit_code == 0, result.output
             assert "offline in-context backend (no LLM)" in result.output
-    metrics = json.loads((tmp_path / "runs" / "eval" / "offline" / "hindsight-valid_seen" / "metrics.json").read_text())
+    metrics = json.loads(
+        (tmp_path / "runs" / "eval" / "offline" / "seed0" / "hindsight-valid_seen" / "metrics.json").read_text()
+    )
     assert metrics["episodes"] == 20 and metrics["llm"]["backend"] == "offline"
     assert metrics["llm_calls"]["per_episode_mean"]["adapter"] > 0
     result = runner.invoke(app, ["tables", "--table", "table3", "--table", "table5", *common])

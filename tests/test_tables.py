@@ -178,9 +178,9 @@ def test_write_table_writes_three_formats_and_csv_parses_back(tmp_path):
 
     md = (out / "table2.md").read_text().splitlines()
     assert md[0].startswith("> Table 2:") and "> - LLM: offline in-context backend (no LLM)" in md
-    assert "| hindsight | 31.0 | 45.0 | 31.0 | 45.0 | Hindsight Planner | 25.61 | 34.95 | 19.00 | 29.90 |" in md
-    assert "| open_loop | 31.0 | 45.0 | 31.0 | 45.0 | — | — | — | — | — |" in md
-    assert "| paper: HLSM | — | — | — | — | HLSM | 29.63 | 38.74 | 18.28 | 31.24 |" in md
+    assert "| hindsight | 31.0 | 45.0 | 31.0 | 45.0 | — | — | Hindsight Planner | 25.61 | 34.95 | 19.00 | 29.90 |" in md
+    assert "| open_loop | 31.0 | 45.0 | 31.0 | 45.0 | 0.0 | 0.0 | — | — | — | — | — |" in md
+    assert "| paper: HLSM | — | — | — | — | — | — | HLSM | 29.63 | 38.74 | 18.28 | 31.24 |" in md
 
     csv = (out / "table2.csv").read_text()
     assert csv.startswith("# Table 2:") and "# LLM: offline in-context backend (no LLM)" in csv
@@ -195,8 +195,10 @@ def test_write_table_writes_three_formats_and_csv_parses_back(tmp_path):
     tex = (out / "table2.tex").read_text().splitlines()
     assert tex[0].startswith("% Table 2:") and "% LLM: offline in-context backend (no LLM)" in tex
     assert r"planner & valid\_seen SR & valid\_seen GC" in "\n".join(tex)
-    assert r"llm\_planner & 31.0 & 45.0 & 31.0 & 45.0 & LLM-Planner & 13.53 & 28.28 & 12.92 & 25.35 \\" in tex
-    assert r"oracle & 31.0 & 45.0 & 31.0 & 45.0 & --- & --- & --- & --- & --- \\" in tex
+    assert (
+        r"llm\_planner & 31.0 & 45.0 & 31.0 & 45.0 & 0.0 & 0.0 & LLM-Planner & 13.53 & 28.28 & 12.92 & 25.35 \\" in tex
+    )
+    assert r"oracle & 31.0 & 45.0 & 31.0 & 45.0 & 0.0 & 0.0 & --- & --- & --- & --- & --- \\" in tex
     assert r"\end{tabular}" in tex
 
     tables.write_table("table2", df.iloc[:1], "a plain header\nsecond line", out)  # replaces in place
@@ -351,3 +353,143 @@ def test_an_llm_run_is_not_called_the_offline_backend(tmp_path):
     text = str(tables.table3(tmp_path)[1])
     assert "LLM: openai backend, model gpt-4-turbo" in text and "offline" not in text
     assert "symbolic executor stands in for HLSM's controller" in text
+
+
+# --- intervals, paired marks, pool seeds, failures (issue 12): runs made from episode records --------------------
+
+TYPES = ("pick_and_place_simple", "look_at_obj_in_light")
+
+
+def records_of(successes: list[bool]) -> list[dict]:
+    """Episode records, three annotations per trial, trials of two task types in turn."""
+    return [
+        {
+            "kind": "episode",
+            "episode_id": f"valid_seen/{TYPES[(i // 3) % 2]}-x/trial_T{i // 3}/{i % 3}",
+            "trial_id": f"trial_T{i // 3}",
+            "task_type": TYPES[(i // 3) % 2],
+            "goal": {"satisfied": int(ok), "total": 1, "success": ok},
+            "expert_len": 40,
+            "low_steps": 50,
+        }
+        for i, ok in enumerate(successes)
+    ]
+
+
+def write_records_run(eval_dir: Path, planner: str, split: str, successes: list[bool], **extra) -> Path:
+    """A run folder as `hplan eval` leaves it: episodes.jsonl, and metrics.json with its figures and intervals
+    computed by hplan from those records."""
+    from hplan.alfred.metrics import EpisodeScore, summarize
+    from hplan.intervals import intervals
+
+    records = records_of(successes)
+    scores = [EpisodeScore(r["task_type"], r["goal"]["satisfied"], 1, 40, 50) for r in records]
+    figures = {**summarize(scores), "ci": intervals(records), "episodes": len(records), "split_episodes": len(records)}
+    folder = write_run(eval_dir, planner, split, **{**figures, **extra})
+    head = {"kind": "header", "stage": "eval", "planner": planner, "split": split, "key": "episode_id",
+            "expected": len(records)}  # fmt: skip
+    (folder / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in [head, *records]))
+    return folder
+
+
+BASE = [i % 5 < 2 for i in range(90)]  # SR 40 %
+WORSE = [ok and i % 15 >= 2 for i, ok in enumerate(BASE)]  # loses 12 episodes, wins none
+
+
+def ablation_runs(eval_dir: Path, splits=tables.SPLITS) -> None:
+    for split in splits:
+        write_records_run(eval_dir, "hindsight", split, BASE)
+        write_records_run(eval_dir, "no_adapter", split, WORSE)
+        write_records_run(eval_dir, "no_hindsight", split, [not ok if i == 0 else ok for i, ok in enumerate(BASE)])
+
+
+def test_table3_gives_intervals_and_marks_paired_differences(tmp_path):
+    ablation_runs(tmp_path)
+    df, prov = tables.table3(tmp_path)
+    lo, hi = df.loc["Hindsight Planner", ["valid_seen SR lo", "valid_seen SR hi"]]
+    assert lo < 40.0 < hi and hi - lo > 10  # 30 trials: wide
+    assert df.loc["w/o Adapter", "Δ valid_seen SR"] == round(-1200 / 90, 1)
+    assert df.loc["w/o Adapter", "Δ valid_seen SR p"] < 0.001  # 12 discordant pairs, all one way
+    assert df.loc["w/o hindsight", "Δ valid_seen SR p"] == 1.0  # one discordant pair
+    md = tables.write_table("table3", df, prov, tmp_path / "out")[0].read_text()
+    assert f"| Hindsight Planner | 40.0 [{lo:.1f}, {hi:.1f}] |" in md
+    assert "| -13.3 [" in md and "] * |" in md and "] ns |" in md
+    assert "*: significant at 0.05 (McNemar p < 0.05), ns: not significant" in md
+    assert "bootstrap clustered by trial (10,000 resamples" in md
+    back = read_csv(tmp_path / "out" / "table3.csv")
+    assert back.loc["w/o Adapter", "Δ valid_seen SR p"] < 0.001 and "valid_seen SR lo" in back.columns
+
+
+def test_table5_marks_each_task_type_against_the_base(tmp_path):
+    ablation_runs(tmp_path, splits=["valid_seen"])
+    df, prov = tables.table5(tmp_path)
+    assert df.loc["all", "w/o Adapter p"] < 0.001 and math.isnan(df.loc["pick_two_obj_and_place", "w/o Adapter p"])
+    assert df.loc["look_at_obj_in_light", "Hindsight Planner lo"] <= df.loc["look_at_obj_in_light", "Hindsight Planner"]
+    md = tables.write_table("table5", df, prov, tmp_path / "out")[0].read_text()
+    assert "* / ns after an ablation's SR" in md
+    assert "Hindsight Planner p" not in df.columns
+
+
+def test_a_run_over_part_of_its_split_says_so(tmp_path):
+    ablation_runs(tmp_path)
+    write_records_run(tmp_path / "part", "hindsight", "valid_seen", BASE[:60], split_episodes=820)
+    for planner in ("no_adapter", "no_hindsight"):
+        write_records_run(tmp_path / "part", planner, "valid_seen", BASE[:60])
+    for planner in tables.ABLATIONS:
+        write_records_run(tmp_path / "part", planner, "valid_unseen", BASE)
+    text = str(tables.table3(tmp_path / "part")[1])
+    assert "run hindsight-valid_seen: planner hindsight, split valid_seen, 60 of 820 episodes" in text
+    assert "note: hindsight-valid_seen ran fewer episodes than their split holds" in text
+    assert "90 of" not in text
+
+
+def test_table3_over_pool_seeds_pools_episodes_and_gives_the_spread(tmp_path):
+    seeds = [tmp_path / f"seed{i}" for i in range(3)]
+    for i, folder in enumerate(seeds):
+        for split in tables.SPLITS:
+            write_records_run(folder, "hindsight", split, [ok if j >= 3 * i else not ok for j, ok in enumerate(BASE)])
+            write_records_run(folder, "no_adapter", split, WORSE)
+            write_records_run(folder, "no_hindsight", split, BASE)
+    df, prov = tables.table3(seeds)
+    assert df.loc["w/o Adapter", "valid_seen SR"] == round(100 * sum(WORSE) / 90, 1)
+    assert df.loc["w/o Adapter", "valid_seen SR seeds sd"] == 0.0
+    sr = [100 * sum(ok if j >= 3 * i else not ok for j, ok in enumerate(BASE)) / 90 for i in range(3)]
+    assert sr == pytest.approx([40.0, 40.0 - 100 / 90, 40.0])  # seed i flips the first 3 i episodes
+    assert df.loc["Hindsight Planner", "valid_seen SR seeds"] == round(sum(sr) / 3, 1)
+    assert df.loc["Hindsight Planner", "valid_seen SR seeds sd"] > 0
+    assert df.loc["Hindsight Planner", "valid_seen SR"] == round(sum(sr) / 3, 1)  # pooled: same episodes per seed
+    text = str(prov)
+    assert "3 pool seeds" in text and "SR (%) per seed, hindsight on valid_seen: " in text
+    md = tables.write_table("table3", df, prov, tmp_path / "out")[0].read_text()
+    assert " ± " in md and "$\\pm$" in (tmp_path / "out" / "table3.tex").read_text()
+
+
+def test_failures_table_counts_and_shares_per_planner_and_split(tmp_path):
+    counts = {"success": 3, "wrong_object": 1, "failure_budget": 4}
+    write_run(tmp_path, "hindsight", "valid_seen", failures=counts)
+    write_run(tmp_path, "open_loop", "valid_seen", failures={"success": 1, "stopped_early": 1})
+    write_run(tmp_path, "oracle", "valid_seen")  # made before failure categories
+    df, prov = tables.failures(tmp_path, splits=["valid_seen"])
+    assert df.loc["failure_budget", "hindsight valid_seen"] == 4 and df.loc["all", "hindsight valid_seen"] == 8
+    assert df.loc["failure_budget", "hindsight valid_seen share"] == 50.0
+    assert df.loc["stopped_early", "open_loop valid_seen share"] == 50.0
+    assert "oracle valid_seen" not in df.columns and "left out oracle-valid_seen" in str(prov)
+    md = tables.write_table("failures", df, prov, tmp_path / "out")[0].read_text()
+    assert "| failure_budget | 4 (50.0 %) | 0 (0.0 %) |" in md
+    assert "wrong_receptacle: the object was meant for another receptacle" in md
+
+
+def test_adapter_table_first_and_last_step(tmp_path):
+    keys = [*tables.PddlArgs.keys(), "all"]
+    accuracy = {"episodes": 4, "first": dict.fromkeys(keys, 0.5), "last": dict.fromkeys(keys, 0.75)}
+    write_run(tmp_path, "hindsight", "valid_seen", adapter_accuracy=accuracy)
+    write_run(tmp_path, "llm_planner", "valid_seen", adapter_accuracy=None)
+    df, _ = tables.adapter(tmp_path, splits=["valid_seen"])
+    assert list(df.columns) == ["hindsight valid_seen first", "hindsight valid_seen last"]
+    assert (
+        df.loc["object_target", "hindsight valid_seen first"] == 50.0
+        and df.loc["all", "hindsight valid_seen last"] == 75.0
+    )
+    write_run(tmp_path / "none", "llm_planner", "valid_seen", adapter_accuracy=None)
+    with pytest.raises(UsageError, match="no run under .* has Adapter accuracies"):
+        tables.adapter(tmp_path / "none", splits=["valid_seen"])

@@ -26,6 +26,7 @@ from hplan.alfred.stats import split_stats
 from hplan.alfred.vocab import TASK_TYPES
 from hplan.config import compose, config_groups, workspace
 from hplan.errors import HplanError, Interrupted, UsageError
+from hplan.intervals import METRICS
 from hplan.llm.backends import BudgetExceeded
 from hplan.llm.cli import app as llm_app
 
@@ -103,15 +104,16 @@ def pct(x: float | None) -> str:
 
 
 def metrics_table(metrics: dict[str, Any], title: str) -> Table:
-    table = Table(title=title, title_justify="left")
+    """The metrics overall and per task type, each with its 95 % interval where the run has them (eval)."""
+    ci = metrics.get("ci")
+    table = Table(title=title, title_justify="left", caption=ci and f"[lo, hi]: {ci['method']}", caption_justify="left")
     for col in ("task type", "episodes", "SR %", "GC %", "PLWSR %", "PLWGC %"):
         table.add_column(col, justify="left" if col == "task type" else "right")
     rows = [*metrics["by_task_type"].items(), ("all", metrics["overall"])]
     for name, m in rows:
-        style = "bold" if name == "all" else None
-        table.add_row(
-            name, str(m["episodes"]), pct(m["SR"]), pct(m["GC"]), pct(m["PLWSR"]), pct(m["PLWGC"]), style=style
-        )
+        bounds = (ci["overall"] if name == "all" else ci["by_task_type"].get(name, {})) if ci else {}
+        cells = [pct(m[k]) + (f" [{pct(b[0])}, {pct(b[1])}]" if (b := bounds.get(k)) else "") for k in METRICS]
+        table.add_row(name, str(m["episodes"]), *cells, style="bold" if name == "all" else None)
     return table
 
 
@@ -307,7 +309,9 @@ def evaluate(
     total = len(eval_episodes(cfg, split))
     with progress_bar() as bar:
         metrics = run_eval(cfg, split, _counting_bar(bar, f"eval {split}", total), retry_errored)
-    console.print(metrics_table(metrics, f"eval on {split}: {_describe(cfg)}, {metrics['episodes']} episodes"))
+    from hplan.tables import coverage
+
+    console.print(metrics_table(metrics, f"eval on {split}: {_describe(cfg)}, {coverage(metrics)}"))
     calls = ", ".join(f"{k} {v:.1f}" for k, v in metrics["llm_calls"]["per_episode_mean"].items())
     console.print(f"LLM calls per episode: {calls}; parse failures {metrics['parse_failures']}")
     if metrics["errored"]:
@@ -382,9 +386,10 @@ def compare(
 def tables(
     ctx: typer.Context,
     which: list[str] = typer.Option(
-        None, "--table", help="table2, table3, table4 or table5 (repeatable; default all)."
+        None, "--table", help="table2, table3, table4, table5, failures or adapter (repeatable; default all)."
     ),
     out: Path = typer.Option(None, help="Where the .md, .csv and .tex files go (default: runs/tables/<llm>)."),
+    seeds: str = typer.Option(None, help="table3 over these pool seeds, e.g. 0,1,2 (each seed's eval.dir)."),
 ) -> None:
     """Write the paper's tables from the eval runs (Markdown, CSV, LaTeX, each with how it was made)."""
     from hplan import tables as t
@@ -392,14 +397,49 @@ def tables(
 
     cfg = compose(ctx.args)
     out = out or Path(cfg.runs_dir) / "tables" / cfg.llm.name
-    for name in which or ["table2", "table3", "table4", "table5"]:
+    for name in which or ["table2", "table3", "table4", "table5", "failures", "adapter"]:
         if name == "table4":
             expert = {s: split_stats(episodes(cfg, s))["subgoals_per_episode"].drop("all").to_dict() for s in t.SPLITS}
             df, prov = t.table4(expert, cfg.eval.dir, planners=("hindsight", "no_adapter", "no_hindsight"))
-        elif name in ("table2", "table3", "table5"):
+        elif name == "table3" and seeds:
+            df, prov = t.table3([compose([*ctx.args, f"pool.seed={s}"]).eval.dir for s in _seed_list(seeds)])
+        elif name in ("table2", "table3", "table5", "failures", "adapter"):
             df, prov = getattr(t, name)(cfg.eval.dir)
         else:
-            raise UsageError(f"unknown table {name!r}: choose table2, table3, table4 or table5")
+            raise UsageError(f"unknown table {name!r}: choose table2, table3, table4, table5, failures or adapter")
         paths = t.write_table(name, df, prov, out)
         console.print(f"{name}: " + ", ".join(str(p) for p in paths))
         console.print(t.to_markdown(df, prov.lines()), markup=False, highlight=False)
+
+
+def _seed_list(text: str) -> list[int]:
+    """`--seeds 0,1,2` as pool seeds."""
+    try:
+        seeds = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--seeds {text!r}: give pool seeds separated by commas, e.g. --seeds 0,1,2") from None
+    if len(set(seeds)) < 2:
+        raise UsageError(f"--seeds {text!r}: give at least two different pool seeds, e.g. --seeds 0,1,2")
+    return seeds
+
+
+@app.command(**OVERRIDES)
+@reports_errors
+def robustness(
+    ctx: typer.Context,
+    split: str = typer.Option("valid_seen", help="A split of the split file."),
+    limit: int = typer.Option(None, min=1, help="Only the first N episodes (a quick look)."),
+) -> None:
+    """SR against the executor's failure rate: hindsight, llm_planner and open_loop at interact_failure_prob
+    0, 0.05, 0.1, 0.2, 0.3 (runs reused), then a table with intervals and a plot (PNG, SVG)."""
+    from hplan import robustness as r
+
+    overrides = list(ctx.args) + ([f"eval.limit={limit}"] if limit else [])
+
+    def done(planner: str, rate: float, metrics: dict[str, Any]) -> None:
+        console.print(f"{planner} at {r.KNOB}={rate:g}: SR {pct(metrics['overall']['SR'])} % ({metrics['episodes']})")
+
+    folder = r.run_grid(overrides, split, done=done)
+    cfg = compose(overrides)
+    paths = r.write(folder, split, Path(cfg.runs_dir) / "tables" / cfg.llm.name)
+    console.print("robustness: " + ", ".join(str(p) for p in paths))

@@ -83,34 +83,36 @@ class Outcomes:
         den = np.stack([np.ones_like(self.success), self.total, self.weight, self.weight], axis=1)
         return num, den
 
-    def where(self, keep: np.ndarray) -> Outcomes:
-        return Outcomes(**{k: getattr(self, k)[keep] for k in self.__dataclass_fields__})
-
 
 def trial_counts(clusters: np.ndarray, resamples: int = RESAMPLES, seed: int = SEED) -> tuple[np.ndarray, np.ndarray]:
     """The cluster index of each episode and a (resamples × clusters) matrix of how often each resample
-    draws each cluster (whole trials drawn with replacement, as many as there are)."""
+    draws each cluster (as many whole trials as there are, drawn with replacement: one flat bincount)."""
     ids, index = np.unique(clusters, return_inverse=True)
-    rng = np.random.default_rng(seed)
-    return index, rng.multinomial(len(ids), np.full(len(ids), 1 / len(ids)), size=resamples).astype(float)
+    n = len(ids)
+    draws = np.random.default_rng(seed).integers(0, n, size=(resamples, n))
+    draws += np.arange(resamples)[:, None] * n  # resample r's draws count in row r
+    return index, np.bincount(draws.ravel(), minlength=resamples * n).reshape(resamples, n).astype(float)
 
 
-def _per_cluster(index: np.ndarray, values: np.ndarray, clusters: int) -> np.ndarray:
-    """Column sums of `values` (episodes × k) within each cluster: clusters × k."""
-    out = np.zeros((clusters, values.shape[1]))
-    np.add.at(out, index, values)
-    return out
-
-
-def _ratios(counts: np.ndarray, index: np.ndarray, num: np.ndarray, den: np.ndarray) -> np.ndarray:
-    """Each resample's ratio of sums per column (NaN where a resample's denominator is 0)."""
-    n = counts.shape[1]
-    top, bottom = counts @ _per_cluster(index, num, n), counts @ _per_cluster(index, den, n)
+def _ratios(trial: np.ndarray, groups: Sequence[np.ndarray], *parts: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Each resample's ratio of sums for every (numerators, denominators) of `parts` (episodes × k each),
+    within each group of episodes (a 0/1 mask over them): resamples × parts × groups × k, NaN where a
+    resample's denominator is 0. The trials are drawn once for all, so every group and part shares them;
+    a group's figure is that of its episodes in each resample (domain estimation)."""
+    index, counts = trial_counts(trial)
+    clusters, k = counts.shape[1], parts[0][0].shape[1]
+    sums = np.zeros((clusters, len(parts), len(groups), 2, k))
+    for i, (num, den) in enumerate(parts):
+        for j, mask in enumerate(groups):
+            np.add.at(sums[:, i, j, 0], index, num * mask[:, None])
+            np.add.at(sums[:, i, j, 1], index, den * mask[:, None])
+    drawn = (counts @ sums.reshape(clusters, -1)).reshape(-1, len(parts), len(groups), 2, k)
+    top, bottom = drawn[..., 0, :], drawn[..., 1, :]
     return np.divide(top, bottom, out=np.full_like(top, np.nan), where=bottom > 0)
 
 
 def _percentiles(stats: np.ndarray) -> list[list[float] | None]:
-    """The percentile interval of each column; None for a column no resample defines."""
+    """The percentile interval of each column of resamples × columns; None for a column no resample defines."""
     out: list[list[float] | None] = []
     tail = 100 * (1 - LEVEL) / 2
     for column in stats.T:
@@ -119,29 +121,36 @@ def _percentiles(stats: np.ndarray) -> list[list[float] | None]:
     return out
 
 
+def _groups(outcomes: Outcomes) -> dict[str, np.ndarray]:
+    """All episodes ("all"), then each task type's, as 0/1 masks."""
+    types = sorted(set(outcomes.task_type))
+    return {"all": np.ones(len(outcomes)), **{t: (outcomes.task_type == t).astype(float) for t in types}}
+
+
+def _by_group(outcomes: Outcomes) -> dict[str, dict[str, list[float] | None]]:
+    """Each metric's interval overall ("all") and per task type, from one resampling of the trials."""
+    if not len(outcomes):
+        return {"all": dict.fromkeys(METRICS)}
+    groups = _groups(outcomes)
+    stats = _ratios(outcomes.trial, list(groups.values()), outcomes.parts())[:, 0]
+    return {g: dict(zip(METRICS, _percentiles(stats[:, j]), strict=True)) for j, g in enumerate(groups)}
+
+
 def metric_intervals(outcomes: Outcomes) -> dict[str, list[float] | None]:
     """The 95 % interval of each metric over these episodes, clustered by trial (None for no episodes)."""
-    if not len(outcomes):
-        return dict.fromkeys(METRICS)
-    index, counts = trial_counts(outcomes.trial)
-    num, den = outcomes.parts()
-    return dict(zip(METRICS, _percentiles(_ratios(counts, index, num, den)), strict=True))
-
-
-def by_task_type(outcomes: Outcomes) -> dict[str, Outcomes]:
-    return {t: outcomes.where(outcomes.task_type == t) for t in sorted(set(outcomes.task_type))}
+    return _by_group(outcomes)["all"]
 
 
 def intervals(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """metrics.json's `ci` block: the method, then each metric's interval overall and per task type."""
-    outcomes = Outcomes.of(records)
+    found = _by_group(Outcomes.of(records))
     return {
         "method": METHOD,
         "level": LEVEL,
         "resamples": RESAMPLES,
         "seed": SEED,
-        "overall": metric_intervals(outcomes),
-        "by_task_type": {t: metric_intervals(o) for t, o in by_task_type(outcomes).items()},
+        "overall": found.pop("all"),
+        "by_task_type": found,
     }
 
 
@@ -189,33 +198,45 @@ class Paired:
 
 def paired(a: Outcomes, b: Outcomes) -> Paired:
     """A − B on episodes given in the same order in both (the same trials); one resampling serves both runs."""
+    return compare_outcomes(a, b, by_type=False)["all"]
+
+
+def compare_outcomes(a: Outcomes, b: Outcomes, by_type: bool = True) -> dict[str, Paired]:
+    """A − B overall ("all") and, `by_type`, per task type, on episodes listed in the same order in both."""
     if len(a) != len(b) or not np.array_equal(a.trial, b.trial):
         raise ValueError("paired outcomes must list the same episodes in the same order")
-    won, lost = a.success > b.success, a.success < b.success
-    counts = {
-        "a_only": int(won.sum()),
-        "b_only": int(lost.sum()),
-        "both": int(((a.success > 0) & (b.success > 0)).sum()),
-        "neither": int(((a.success == 0) & (b.success == 0)).sum()),
-    }
-    p = mcnemar(counts["a_only"], counts["b_only"])
-    if not len(a):
-        return Paired(0, None, None, None, None, None, None, p, **counts)
-    (num_a, den_a), (num_b, den_b) = a.parts(), b.parts()
+    groups = _groups(a) if by_type else {"all": np.ones(len(a))}
     cols = [0, 1]  # SR, GC
-    point = num_a[:, cols].sum(0) / den_a[:, cols].sum(0) - num_b[:, cols].sum(0) / den_b[:, cols].sum(0)
-    index, draws = trial_counts(a.trial)
-    diff = _ratios(draws, index, num_a[:, cols], den_a[:, cols]) - _ratios(draws, index, num_b[:, cols], den_b[:, cols])
-    sr_ci, gc_ci = _percentiles(diff)
-    sr_a, sr_b = float(a.success.mean()), float(b.success.mean())
-    return Paired(len(a), sr_a, sr_b, float(point[0]), sr_ci, float(point[1]), gc_ci, p, **counts)
+    (num_a, den_a), (num_b, den_b) = a.parts(), b.parts()
+    diffs = None
+    if len(a):
+        stats = _ratios(
+            a.trial, list(groups.values()), (num_a[:, cols], den_a[:, cols]), (num_b[:, cols], den_b[:, cols])
+        )
+        diffs = stats[:, 0] - stats[:, 1]  # resamples × groups × (SR, GC)
+    out = {}
+    for j, (name, mask) in enumerate(groups.items()):
+        keep = mask > 0
+        sa, sb = a.success[keep], b.success[keep]
+        counts = {
+            "a_only": int((sa > sb).sum()),
+            "b_only": int((sa < sb).sum()),
+            "both": int(((sa > 0) & (sb > 0)).sum()),
+            "neither": int(((sa == 0) & (sb == 0)).sum()),
+        }
+        p = mcnemar(counts["a_only"], counts["b_only"])
+        if not keep.any() or diffs is None:
+            out[name] = Paired(0, None, None, None, None, None, None, p, **counts)
+            continue
+        rate_a = num_a[keep][:, cols].sum(0) / den_a[keep][:, cols].sum(0)
+        rate_b = num_b[keep][:, cols].sum(0) / den_b[keep][:, cols].sum(0)
+        sr_ci, gc_ci = _percentiles(diffs[:, j])
+        point = rate_a - rate_b
+        out[name] = Paired(int(keep.sum()), float(rate_a[0]), float(rate_b[0]), float(point[0]), sr_ci,
+                           float(point[1]), gc_ci, p, **counts)  # fmt: skip
+    return out
 
 
 def compare_records(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, Paired]:
     """Paired results overall ("all") and per task type, for records already aligned (same episodes, order)."""
-    oa, ob = Outcomes.of(a), Outcomes.of(b)
-    out = {"all": paired(oa, ob)}
-    for t in sorted(set(oa.task_type)):
-        keep = oa.task_type == t
-        out[t] = paired(oa.where(keep), ob.where(keep))
-    return out
+    return compare_outcomes(Outcomes.of(a), Outcomes.of(b))

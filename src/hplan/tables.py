@@ -3,7 +3,12 @@ out, written as Markdown, CSV and LaTeX, each with a header that says how it was
 
 Every table function returns `(DataFrame, Provenance)`; `write_table` writes `<name>.md`, `.csv` and `.tex`.
 Rates are shown in percent with one decimal, sub-goal lengths with two; a missing figure is "—" in Markdown
-and LaTeX and an empty cell in CSV. The paper's published figures (PAPER_TABLE1 to PAPER_TABLE5, recorded below
+and LaTeX and an empty cell in CSV. A figure's companions are columns of their own in the CSV and join its
+cell in Markdown and LaTeX: `<c> lo` and `<c> hi` (its 95 % interval, hplan.intervals) as "[lo, hi]",
+`<c> sd` (the spread across pool seeds) as "± sd", `<c> share` (percent of the episodes) as "(share %)", and
+`<c> p` (a paired test against the base method) as a mark, * for p < 0.05 and ns otherwise.
+
+The paper's published figures (PAPER_TABLE1 to PAPER_TABLE5, recorded below
 with their source) stand beside ours in columns marked paper, and every header says the paper's setting.
 """
 
@@ -15,15 +20,21 @@ import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import yaml
 
+from hplan import intervals as iv
+from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.stats import PAPER_TABLE4
 from hplan.alfred.vocab import TASK_TYPES
+from hplan.compare import both_completed, load
 from hplan.errors import UsageError
+from hplan.failures import CATEGORIES
 
 SPLITS: tuple[str, ...] = ("valid_seen", "valid_unseen")
 PLANNERS: tuple[str, ...] = ("hindsight", "llm_planner", "open_loop", "oracle")
@@ -125,6 +136,23 @@ class Run:
         """Whether the planner saw the annotation's step-by-step instructions (the paper's "low inst.")."""
         return bool(self.planner.get("step_instructions"))
 
+    @cached_property
+    def records(self) -> list[dict[str, Any]] | None:
+        """The run's episode records (episodes.jsonl beside metrics.json), for paired tests; None without."""
+        return load(self.path.parent).records if self.path.with_name("episodes.jsonl").is_file() else None
+
+    def figures(self, task_type: str | None = None) -> dict[str, Any]:
+        """metrics.json's figures overall, or of one task type ({} where it has none)."""
+        if task_type is None:
+            return self.metrics.get("overall") or {}
+        return (self.metrics.get("by_task_type") or {}).get(task_type) or {}
+
+    def interval(self, metric: str, task_type: str | None = None) -> list[float] | None:
+        """metrics.json's 95 % interval of a metric (None for a run made before hplan gave intervals)."""
+        ci = self.metrics.get("ci") or {}
+        block = ci.get("overall") if task_type is None else (ci.get("by_task_type") or {}).get(task_type)
+        return (block or {}).get(metric)
+
 
 @dataclass
 class Provenance:
@@ -141,10 +169,22 @@ class Provenance:
         for r in self.runs:
             m = r.metrics
             out.append(
-                f"run {r.name}: planner {m.get('planner')}, split {m.get('split')}, {_episodes(m)} episodes, "
+                f"run {r.name}: planner {m.get('planner')}, split {m.get('split')}, {coverage(m)}, "
                 f"created {m.get('created', 'unknown')}, git {m.get('git_commit', 'unknown')}, "
                 f"config {m.get('config_hash', 'unknown')}"
                 + (", with step-by-step instructions" if r.step_instructions else "")
+            )
+        partial = [r.name for r in self.runs if _is_subset(r.metrics)]
+        if partial:
+            out.append(
+                f"note: {', '.join(partial)} ran fewer episodes than their split holds (eval.limit or shards): "
+                "their figures are of those episodes only"
+            )
+        bare = [r.name for r in self.runs if "ci" not in r.metrics]
+        if bare:
+            out.append(
+                f"note: {', '.join(bare)} have no intervals (made before hplan computed them): run their "
+                "`hplan eval` again, which reuses every episode and rewrites metrics.json"
             )
         commits = {r.metrics.get("git_commit", "unknown") for r in self.runs}
         if len(commits) > 1:
@@ -171,6 +211,20 @@ def executor_label(metrics: Mapping[str, Any]) -> str:
 
 def _episodes(metrics: Mapping[str, Any]) -> Any:
     return metrics.get("episodes", (metrics.get("overall") or {}).get("episodes", "?"))
+
+
+def _is_subset(metrics: Mapping[str, Any]) -> bool:
+    """Whether the run holds fewer episodes than its split (its errored ones count as run)."""
+    total = metrics.get("split_episodes")
+    return total is not None and _episodes(metrics) + metrics.get("errored", 0) < total
+
+
+def coverage(metrics: Mapping[str, Any]) -> str:
+    """ "60 of 820 episodes" for a run over part of its split, else "820 episodes"; errored ones said."""
+    errored = f" ({metrics['errored']} errored, left out)" if metrics.get("errored") else ""
+    if _is_subset(metrics):
+        return f"{_episodes(metrics)} of {metrics['split_episodes']} episodes{errored}"
+    return f"{_episodes(metrics)} episodes{errored}"
 
 
 def _settings_lines(runs: Sequence[Run]) -> list[str]:
@@ -245,14 +299,65 @@ def _pct(x: Any) -> float:
     return math.nan if x is None else round(100 * float(x), 1)
 
 
+def _rate(run: Run | None, label: str, metric: str, task_type: str | None = None) -> dict[str, float]:
+    """A run's rate (%) as `label` with its 95 % interval as `label lo` / `label hi` (NaN where missing)."""
+    ci = (run.interval(metric, task_type) if run else None) or [None, None]
+    value = run.figures(task_type).get(metric) if run else None
+    return {label: _pct(value), f"{label} lo": _pct(ci[0]), f"{label} hi": _pct(ci[1])}
+
+
 def _ours(runs: Mapping[str, Run], splits: Sequence[str]) -> dict[str, float]:
-    """Our SR and GC (%) per split (NaN for a split without a run)."""
+    """Our SR and GC (%) per split with their intervals (NaN for a split without a run)."""
     row: dict[str, float] = {}
     for split in splits:
-        overall = runs[split].metrics.get("overall", {}) if split in runs else {}
         for metric in ("SR", "GC"):
-            row[f"{split} {metric}"] = _pct(overall.get(metric))
+            row.update(_rate(runs.get(split), f"{split} {metric}", metric))
     return row
+
+
+def _pooled(runs: Sequence[Run]) -> list[dict[str, Any]]:
+    """The episode records of runs of one variant over several pool seeds as one run: each episode id is
+    prefixed with its seed's place, so two variants pair seed by seed; the trial stays the cluster."""
+    pooled = []
+    for i, run in enumerate(runs):
+        if run.records is None:
+            raise UsageError(
+                f"{run.path.parent} has no episodes.jsonl, which pooling seeds needs: run its `hplan eval` again"
+            )
+        pooled += [{**r, "episode_id": f"{i}:{r['episode_id']}"} for r in run.records]
+    return pooled
+
+
+def _paired(runs: Sequence[Run], bases: Sequence[Run]) -> dict[str, iv.Paired] | None:
+    """A variant's runs against the base method's (one per pool seed, in one order) on the episodes both
+    completed, overall ("all") and per task type; None where a run lacks its episode records."""
+    if any(r.records is None for r in (*runs, *bases)):
+        return None
+    a, b = both_completed(_pooled(runs), _pooled(bases))
+    return iv.compare_records(a, b) if a else None
+
+
+def _delta(paired: iv.Paired | None, label: str, fallback: float | None = None) -> dict[str, float]:
+    """A paired difference in points as `label`, its interval and its McNemar p (`label p`); without records
+    only the unpaired `fallback`."""
+    if paired is None:
+        return {label: _pct(fallback), f"{label} lo": math.nan, f"{label} hi": math.nan, f"{label} p": math.nan}
+    lo, hi = paired.sr_ci or [None, None]
+    return {label: _pct(paired.sr_diff), f"{label} lo": _pct(lo), f"{label} hi": _pct(hi), f"{label} p": paired.p_value}
+
+
+def _interval_lines(runs: Sequence[Run], paired: bool) -> list[str]:
+    """What the brackets and the marks mean, for a table's header."""
+    lines = [f"[lo, hi]: {iv.METHOD}; an interval of a handful of episodes or trials is wide or collapses to a point"]
+    if paired:
+        lines.append(
+            f"Δ: the difference to the Hindsight Planner, {iv.PAIRED_METHOD}; *: significant at 0.05 (McNemar "
+            "p < 0.05), ns: not significant; — where a run has no episodes.jsonl to pair"
+        )
+        sizes = {r.name: len(r.records) for r in runs if r.records is not None}
+        if len(set(sizes.values())) > 1:
+            lines.append("paired on the episodes both runs completed: the runs cover different episodes")
+    return lines
 
 
 def _paper_rates(paper: Mapping[str, float], splits: Sequence[str]) -> dict[str, float]:
@@ -307,22 +412,31 @@ def table2(
     eval_dir = Path(eval_dir)
     rows, used = {}, []
     extras = [p for p in _planners_present(eval_dir, splits) if p not in planners]
+    by_planner: dict[str, dict[str, Run]] = {}
     for planner in [*planners, *extras]:
-        runs = {}
-        for split in splits:
-            if planner in planners or (eval_dir / run_name(planner, split) / "metrics.json").is_file():
-                runs[split] = load_run(eval_dir, planner, split)
+        by_planner[planner] = {
+            split: load_run(eval_dir, planner, split)
+            for split in splits
+            if planner in planners or (eval_dir / run_name(planner, split) / "metrics.json").is_file()
+        }
+    base = by_planner.get("hindsight", {})
+    for planner, runs in by_planner.items():
         used += runs.values()
         model = _paper_model(list(runs.values()))
-        rows[planner] = {
-            **_ours(runs, splits),
-            "paper model": model,
-            **_paper_rates(PAPER_TABLE2.get(model, {}), splits),
-        }
+        rows[planner] = {**_ours(runs, splits)}
+        for split in splits:
+            run, against = runs.get(split), base.get(split)
+            both = planner != "hindsight" and run is not None and against is not None
+            pair = _paired([run], [against]) if both else None
+            rows[planner].update(
+                _delta(pair and pair["all"], f"Δ {split} SR", _difference(run, against) if both else None)
+            )
+        rows[planner].update({"paper model": model, **_paper_rates(PAPER_TABLE2.get(model, {}), splits)})
     shown = {row["paper model"] for row in rows.values()}
     for model in [m for m in PAPER_TABLE2 if m not in shown]:
         rows[f"paper: {model}"] = {
             **_ours({}, splits),
+            **{k: v for split in splits for k, v in _delta(None, f"Δ {split} SR").items()},
             "paper model": model,
             **_paper_rates(PAPER_TABLE2[model], splits),
         }
@@ -331,6 +445,7 @@ def table2(
     title = f"Table 2: SR and GC (%) on ALFRED {' and '.join(splits)} per planner, made by hplan.tables.table2"
     notes = [
         *_paper_lines(used, "Table 2 (the same low-level controller, HLSM)"),
+        *_interval_lines(used, paired=True),
         "paper model: the paper's row beside ours; rows named paper: are the paper's only (HLSM is fully "
         "supervised, the others few-shot), with — in our columns",
     ]
@@ -347,19 +462,30 @@ def table2(
     return df, Provenance(title, used, notes)
 
 
-def table3(eval_dir: Path | str = "runs/eval", splits: Sequence[str] = SPLITS) -> tuple[pd.DataFrame, Provenance]:
+def table3(
+    eval_dir: Path | str | Sequence[Path | str] = "runs/eval", splits: Sequence[str] = SPLITS
+) -> tuple[pd.DataFrame, Provenance]:
     """The ablation: SR and GC (%) of the Hindsight Planner, without the adapter and without hindsight, the
-    paper's beside (Table 3), then each variant's SR minus the base method's, ours and the paper's."""
-    eval_dir = Path(eval_dir)
-    runs = {planner: {split: load_run(eval_dir, planner, split) for split in splits} for planner in ABLATIONS}
-    used = [r for by_split in runs.values() for r in by_split.values()]
+    paper's beside (Table 3), then each variant's SR minus the base method's, ours (paired) and the paper's.
+
+    Given several eval folders (one per pool seed), every figure pools the seeds' episodes and each rate has
+    beside it the mean and standard deviation of the per-seed figures."""
+    dirs = [Path(eval_dir)] if isinstance(eval_dir, str | Path) else [Path(d) for d in eval_dir]
+    runs = {p: {split: [load_run(d, p, split) for d in dirs] for split in splits} for p in ABLATIONS}
+    used = [r for by_split in runs.values() for seeds in by_split.values() for r in seeds]
     base, paper_base = runs["hindsight"], PAPER_TABLE3["hindsight"]
     rows = {}
     for planner, label in ABLATIONS.items():
         paper = PAPER_TABLE3[planner]
-        rows[label] = {**_ours(runs[planner], splits), **_paper_rates(paper, splits)}
+        rows[label] = {}
         for split in splits:
-            rows[label][f"Δ {split} SR"] = _pct(_difference(runs[planner][split], base[split]))
+            seeds = runs[planner][split]
+            rows[label].update(_seed_rates(seeds, split) if len(dirs) > 1 else _ours({split: seeds[0]}, [split]))
+        rows[label].update(_paper_rates(paper, splits))
+        for split in splits:
+            pair = _paired(runs[planner][split], base[split]) if planner != "hindsight" else None
+            unpaired = _difference(runs[planner][split][0], base[split][0]) if len(dirs) == 1 else None
+            rows[label].update(_delta(pair and pair["all"], f"Δ {split} SR", unpaired))
         for split in splits:
             key = f"{split} SR"
             rows[label][f"paper Δ {key}"] = round(paper[key] - paper_base[key], 2) if key in paper else math.nan
@@ -368,11 +494,51 @@ def table3(eval_dir: Path | str = "runs/eval", splits: Sequence[str] = SPLITS) -
     title = f"Table 3: ablation, SR and GC (%) on ALFRED {' and '.join(splits)}, made by hplan.tables.table3"
     notes = [
         *_paper_lines(used, "Table 3 (the ablation)"),
+        *_interval_lines(used, paired=True),
         "Δ: the variant's SR minus the Hindsight Planner's on the same split, in points (ours from unrounded rates)",
         "the paper reports one run and no intervals: on about 820 episodes a 95 % interval on an SR near 20 % is "
         "about ± 2.7 points, wider than most of these differences",
     ]
+    if len(dirs) > 1:
+        notes += _seed_lines(runs, dirs)
     return df, Provenance(title, used, notes)
+
+
+def _seed_rates(seeds: Sequence[Run], split: str) -> dict[str, float]:
+    """SR and GC (%) of one variant over several pool seeds: pooled over their episodes with the pooled
+    interval, then `<rate> seeds` (the mean of the per-seed figures) and `<rate> seeds sd` (their spread)."""
+    outcomes = iv.Outcomes.of(_pooled(seeds))
+    num, den = outcomes.parts()
+    ci = iv.metric_intervals(outcomes)
+    row: dict[str, float] = {}
+    for metric in ("SR", "GC"):
+        i, label = iv.METRICS.index(metric), f"{split} {metric}"
+        per_seed = [100 * float(r.figures().get(metric) or math.nan) for r in seeds]
+        lo, hi = ci[metric] or [None, None]
+        row[label] = _pct(num[:, i].sum() / den[:, i].sum())
+        row.update({f"{label} lo": _pct(lo), f"{label} hi": _pct(hi)})
+        row.update({f"{label} seeds": round(float(np.mean(per_seed)), 1), f"{label} seeds sd": _sd(per_seed)})
+    return row
+
+
+def _sd(values: Sequence[float]) -> float:
+    """The sample standard deviation (n − 1), one decimal."""
+    return round(float(np.std(values, ddof=1)), 1)
+
+
+def _seed_lines(runs: Mapping[str, Mapping[str, Sequence[Run]]], dirs: Sequence[Path]) -> list[str]:
+    """How a table over several pool seeds was pooled, and each variant's per-seed SR."""
+    lines = [
+        f"{len(dirs)} pool seeds ({', '.join(map(str, dirs))}): each rate pools every seed's episodes, its interval "
+        "clustered by trial across seeds (a trial is one cluster in every seed); seeds: the mean ± standard "
+        "deviation (n − 1) of the per-seed figures, the spread that the draw of the few-shot pool adds; "
+        "Δ paired seed by seed"
+    ]
+    for planner, by_split in runs.items():
+        for split, seeds in by_split.items():
+            values = ", ".join(_cell(_pct(r.figures().get("SR")), 1) for r in seeds)
+            lines.append(f"SR (%) per seed, {planner} on {split}: {values}")
+    return lines
 
 
 def _difference(run: Run, base: Run) -> float | None:
@@ -416,23 +582,34 @@ def table4(
 
 
 def table5(eval_dir: Path | str = "runs/eval", split: str = "valid_seen") -> tuple[pd.DataFrame, Provenance]:
-    """SR (%) per task type of the Hindsight Planner and its two ablations on `split`, the paper's beside (its
+    """SR (%) per task type of the Hindsight Planner and its two ablations on `split`, each with its interval
+    and each ablation's paired test against the Hindsight Planner on the same task type, the paper's beside (its
     Table 5, on valid_seen only; its "all" row is Table 3's valid_seen SR)."""
     eval_dir = Path(eval_dir)
     runs = {planner: load_run(eval_dir, planner, split) for planner in ABLATIONS}
     index = [*_task_types(list(runs.values()), "by_task_type"), "all"]
-    data: dict[str, list[float]] = {}
+    rows: dict[str, dict[str, float]] = {t: {} for t in index}
     for planner, label in ABLATIONS.items():
-        m = runs[planner].metrics
-        by_type = {**(m.get("by_task_type") or {}), "all": m.get("overall") or {}}
-        data[label] = [_pct((by_type.get(t) or {}).get("SR")) for t in index]
+        pairs = _paired([runs[planner]], [runs["hindsight"]]) if planner != "hindsight" else None
+        for t in index:
+            rows[t].update(_rate(runs[planner], label, "SR", None if t == "all" else t))
+            if planner != "hindsight":
+                pair = (pairs or {}).get(t)
+                rows[t][f"{label} p"] = pair.p_value if pair else math.nan
     for planner, label in ABLATIONS.items():
         paper = {**PAPER_TABLE5[planner], "all": PAPER_TABLE3[planner][f"{PAPER_TABLE5_SPLIT} SR"]}
-        data[f"paper {label}"] = [paper.get(t, math.nan) if split == PAPER_TABLE5_SPLIT else math.nan for t in index]
-    df = pd.DataFrame(data, index=index)
+        for t in index:
+            rows[t][f"paper {label}"] = paper.get(t, math.nan) if split == PAPER_TABLE5_SPLIT else math.nan
+    df = pd.DataFrame.from_dict(rows, orient="index")
     df.index.name = "task type"
     title = f"Table 5: SR (%) per task type on ALFRED {split}, made by hplan.tables.table5"
-    notes = _paper_lines(list(runs.values()), f"Table 5 (SR per task type on {PAPER_TABLE5_SPLIT})")
+    notes = [
+        *_paper_lines(list(runs.values()), f"Table 5 (SR per task type on {PAPER_TABLE5_SPLIT})"),
+        *_interval_lines(list(runs.values()), paired=False),
+        f"* / ns after an ablation's SR: its paired difference to the Hindsight Planner on the same task type is / "
+        f"is not significant at 0.05 ({iv.PAIRED_METHOD}); per task type the tests are not corrected for "
+        "multiplicity",
+    ]
     if split == PAPER_TABLE5_SPLIT:
         notes.append(
             "paper columns: its task types Examine, Pick, Clean, Stack, Pick Two, Heat, Cool are "
@@ -442,6 +619,77 @@ def table5(eval_dir: Path | str = "runs/eval", split: str = "valid_seen") -> tup
     else:
         notes.append(f"the paper reports SR per task type on {PAPER_TABLE5_SPLIT} only, so its columns show —")
     return df, Provenance(title, list(runs.values()), notes)
+
+
+def _runs_present(eval_dir: Path, splits: Sequence[str]) -> list[Run]:
+    """Every `<planner>-<split>` run under `eval_dir` for `splits`; none is a UsageError saying what to run."""
+    runs = [
+        load_run(eval_dir, planner, split)
+        for planner in _planners_present(eval_dir, splits)
+        for split in splits
+        if (eval_dir / run_name(planner, split) / "metrics.json").is_file()
+    ]
+    if not runs:
+        raise UsageError(f"no eval runs under {eval_dir} for {', '.join(splits)}: run `hplan eval` first")
+    return runs
+
+
+def _rerun_note(runs: Sequence[Run], what: str) -> list[str]:
+    return (
+        [f"left out {', '.join(r.name for r in runs)}: made before hplan recorded {what}; run their `hplan eval` "
+         "again, which reuses every episode and rewrites metrics.json"]
+        if runs
+        else []
+    )  # fmt: skip
+
+
+def failures(eval_dir: Path | str = "runs/eval", splits: Sequence[str] = SPLITS) -> tuple[pd.DataFrame, Provenance]:
+    """Why episodes fail: per category (hplan.failures), each run's count of episodes and their share (%),
+    for every planner with a run under `eval_dir`."""
+    runs = _runs_present(Path(eval_dir), splits)
+    shown = [r for r in runs if "failures" in r.metrics]
+    columns: dict[str, list[float]] = {}
+    for r in shown:
+        counts = r.metrics["failures"]
+        total = sum(counts.values())
+        label = f"{r.metrics['planner']} {r.metrics['split']}"
+        columns[label] = [*(counts.get(c, 0) for c in CATEGORIES), total]
+        columns[f"{label} share"] = [_pct(counts.get(c, 0) / total if total else None) for c in CATEGORIES] + [100.0]
+    df = pd.DataFrame(columns, index=[*CATEGORIES, "all"])
+    df.index.name = "category"
+    notes = [
+        "each episode's category: the first rule that holds, read from its record and its goal (hplan.failures); "
+        "count (share of the run's episodes, %)",
+        *(f"{name}: {rule}" for name, rule in CATEGORIES.items()),
+        *_rerun_note([r for r in runs if "failures" not in r.metrics], "failure categories"),
+    ]
+    title = "Failures: episodes per failure category, per planner and split, made by hplan.tables.failures"
+    return df, Provenance(title, shown, notes)
+
+
+def adapter(eval_dir: Path | str = "runs/eval", splits: Sequence[str] = SPLITS) -> tuple[pd.DataFrame, Provenance]:
+    """The Adapter's accuracy (%) per PDDL key at the first and at the last planning step of each episode,
+    for every run with an Adapter under `eval_dir` ("all": every key right at once)."""
+    runs = [r for r in _runs_present(Path(eval_dir), splits) if r.metrics.get("adapter_accuracy")]
+    if not runs:
+        raise UsageError(f"no run under {eval_dir} has Adapter accuracies: run `hplan eval` with planner=hindsight")
+    keys = [*PddlArgs.keys(), "all"]
+    columns = {
+        f"{r.metrics['planner']} {r.metrics['split']} {when}": [
+            _pct(r.metrics["adapter_accuracy"][when][k]) for k in keys
+        ]
+        for r in runs
+        for when in ("first", "last")
+    }
+    df = pd.DataFrame(columns, index=keys)
+    df.index.name = "PDDL key"
+    notes = [
+        "first / last: the Adapter's prediction at an episode's first and last planning step against the trial's "
+        "pddl_params; share of the run's episodes that had an Adapter prediction",
+        *(f"run {r.name}: {r.metrics['adapter_accuracy']['episodes']} episodes with predictions" for r in runs),
+    ]
+    title = "Adapter accuracy (%) per PDDL key, first and last planning step, made by hplan.tables.adapter"
+    return df, Provenance(title, runs, notes)
 
 
 def _decimals(column: pd.Series) -> int:
@@ -457,12 +705,41 @@ def _cell(value: Any, decimals: int) -> str:
     return f"{value:.{decimals}f}" if isinstance(value, float) else str(value)
 
 
+COMPANIONS = (" lo", " hi", " sd", " share", " p")
+SIGNIFICANCE = 0.05
+
+
+def _shown(df: pd.DataFrame) -> list[str]:
+    """The columns Markdown and LaTeX show: every one that is not another's companion."""
+    names = set(map(str, df.columns))
+    return [c for c in map(str, df.columns) if not any(c.endswith(x) and c[: -len(x)] in names for x in COMPANIONS)]
+
+
+def _joined(row: Mapping[str, Any], column: str, decimals: int) -> str:
+    """A cell with its companions: "24.1 [21.0, 27.3] *", "24.1 ± 1.2", "12 (5.9 %)"."""
+    text = _cell(row[column], decimals)
+    if text == MISSING:
+        return text
+    present = {x: row.get(column + x) for x in COMPANIONS if isinstance(row.get(column + x), float | int)}
+    present = {x: v for x, v in present.items() if not math.isnan(v)}
+    if " lo" in present and " hi" in present:
+        text += f" [{present[' lo']:.{decimals}f}, {present[' hi']:.{decimals}f}]"
+    if " sd" in present:
+        text += f" ± {present[' sd']:.{decimals}f}"
+    if " share" in present:
+        text += f" ({present[' share']:.1f} %)"
+    if " p" in present:
+        text += " *" if present[" p"] < SIGNIFICANCE else " ns"
+    return text
+
+
 def _rows(df: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
-    head = [str(df.index.name or ""), *map(str, df.columns)]
-    places = [_decimals(df[c]) for c in df.columns]
+    shown = _shown(df)
+    head = [str(df.index.name or ""), *shown]
+    places = {c: _decimals(df[c]) for c in shown}
     body = [
-        [str(idx), *(_cell(v, d) for v, d in zip(row, places, strict=True))]
-        for idx, row in zip(df.index, df.itertuples(index=False), strict=True)
+        [str(idx), *(_joined(row, c, places[c]) for c in shown)]
+        for idx, row in zip(df.index, df.to_dict(orient="records"), strict=True)
     ]
     return head, body
 
@@ -473,7 +750,7 @@ def to_markdown(df: pd.DataFrame, header: Sequence[str]) -> str:
     head, body = _rows(df)
     esc = [[c.replace("|", "\\|") for c in row] for row in [head, *body]]
     lines = [f"> {line}" if i == 0 else f"> - {line}" for i, line in enumerate(header)]
-    align = [":---", *("---:" if pd.api.types.is_numeric_dtype(df[c]) else ":---" for c in df.columns)]
+    align = [":---", *("---:" if pd.api.types.is_numeric_dtype(df[c]) else ":---" for c in _shown(df))]
     lines += ["", "| " + " | ".join(esc[0]) + " |", "|" + "|".join(align) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in esc[1:]]
     return "\n".join(lines) + "\n"
@@ -497,6 +774,8 @@ _LATEX = {
     "^": r"\textasciicircum{}",
     MISSING: "---",
     "Δ": r"$\Delta$",
+    "±": r"$\pm$",
+    "−": "-",
 }
 
 
@@ -508,7 +787,7 @@ def to_latex(df: pd.DataFrame, header: Sequence[str]) -> str:
     """The header as `%` lines, then a plain tabular (no packages needed)."""
     head, body = _rows(df)
     lines = [f"% {line}" for line in header]
-    lines += [r"\begin{tabular}{l" + "r" * len(df.columns) + "}", r"\hline"]
+    lines += [r"\begin{tabular}{l" + "r" * len(_shown(df)) + "}", r"\hline"]
     lines += [" & ".join(_tex(c) for c in head) + r" \\", r"\hline"]
     lines += [" & ".join(_tex(c) for c in row) + r" \\" for row in body]
     lines += [r"\hline", r"\end{tabular}"]

@@ -35,7 +35,8 @@ relabel:
 eval:
   split: valid_unseen
   limit: null
-  dir: ${runs_dir}/eval/${llm.name}
+  # one folder per pool draw: runs of another pool.seed are another experiment (`make table3 SEEDS=0,1,2`)
+  dir: ${runs_dir}/eval/${llm.name}/seed${pool.seed}
   concurrency: 8
   shard: 0
   num_shards: 1
