@@ -144,7 +144,7 @@ class Config:
 def default_alfred_root() -> str:
     """ALFRED's root when $HPLAN_ALFRED_ROOT is unset: ../shared/alfred beside the checkout, or alfred/ in the
     workspace when hplan is installed from a wheel."""
-    return f"{PROJECT_ROOT}/../shared/alfred" if PROJECT_ROOT else "alfred"
+    return f"{PROJECT_ROOT}/../shared/alfred" if PROJECT_ROOT else os.path.abspath("alfred")
 
 
 ConfigStore.instance().store(name="base_config", node=Config)
