@@ -140,3 +140,29 @@ def test_data_check_exit_codes(alfred_root, valid_seen, tmp_path):
     path.write_text("{")
     result = hplan("data", "check", "--split", "valid_seen", f"data.root={root}")
     assert result.exit_code == 1 and "1 problem" in result.output
+
+
+@pytest.mark.parametrize(
+    "workdir, env",
+    [(["--workdir", "ws"], {}), ([], {"HPLAN_HOME": "ws"}), (["--workdir", "ws"], {"HPLAN_HOME": "elsewhere"})],
+    ids=["option", "HPLAN_HOME", "option-over-HPLAN_HOME"],
+)
+def test_workspace_holds_data_and_runs(workdir, env, alfred_root, tmp_path, monkeypatch):
+    """The data cache and the runs go into the workspace, wherever the command is typed; the CLI returns to
+    the folder it started in (it may run inside a Python process)."""
+    here = tmp_path / "here"
+    (here / "ws").mkdir(parents=True)
+    monkeypatch.chdir(here)
+    args = [*workdir, "replay", "--split", "valid_seen", "--limit", "2", f"data.root={alfred_root}"]
+    result = runner.invoke(app, args, env=env)
+    assert result.exit_code == 0, result.output
+    assert json.loads((here / "ws/runs/replay/valid_seen-expert/metrics.json").read_text())["overall"]["SR"] == 1.0
+    assert list((here / "ws/data/cache").glob("index-valid_seen-*"))
+    assert sorted(p.name for p in here.iterdir()) == ["ws"] and Path.cwd() == here
+
+
+def test_missing_workspace_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = hplan("--workdir", "nowhere", "replay")
+    assert result.exit_code == 2 and "workspace" in result.output and "nowhere" in result.output
+    assert list(tmp_path.iterdir()) == []
