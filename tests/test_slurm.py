@@ -17,13 +17,14 @@ from pathlib import Path
 
 import pytest
 
-from hplan.config import PROJECT_ROOT
+from hplan.config import compose
 from hplan.llm.cache import ResponseCache
+from hplan.stages.pipeline import eval_dir
 
 pytestmark = [pytest.mark.slow, pytest.mark.slurm]
 
-SCRIPTS = PROJECT_ROOT / "scripts"
-LIMIT, SHARDS = 6, 2  # 3 episodes a shard: the kill lands after the first
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+SPLIT, LIMIT, SHARDS = "valid_unseen", 6, 2  # 3 episodes a shard: the kill lands after the first
 EVENT_S = 900  # the bound on any one wait below: a failure past it, never a pause
 
 
@@ -94,7 +95,7 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
 
     one = [*data, f"runs_dir={tmp_path / 'one'}", f"llm.cache_path={tmp_path / 'one.sqlite'}"]
     started = time.monotonic()
-    alone = _hplan(cluster, tmp_path, "eval", "--split", "valid_unseen", "--limit", str(LIMIT), *one)
+    alone = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
     print(f"one process: {time.monotonic() - started:.1f}s for {LIMIT} episodes")
     assert alone.returncode == 0, alone.stderr
 
@@ -102,7 +103,9 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
     runs, cache = tmp_path / "sweep", tmp_path / "sweep.sqlite"
     sharded = [*data, f"runs_dir={runs}", f"llm.cache_path={cache}", f"eval.limit={LIMIT}", "eval.concurrency=1"]
     sweep = ["sweep", "hydra/launcher=slurm", f"eval.num_shards={SHARDS}", "eval.shard=0,1", *sharded]
-    shard0, shard1 = (runs / "eval" / "offline" / f"no_hindsight-valid_unseen-shard{i}of2" for i in (0, 1))
+    shard0, shard1 = (
+        eval_dir(compose([*sharded, f"eval.num_shards={SHARDS}", f"eval.shard={i}"]), SPLIT) for i in (0, 1)
+    )
     with (tmp_path / "sweep-1.log").open("w") as out:
         first = subprocess.Popen(
             [sys.executable, "-m", "hplan", *sweep], env=cluster, cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT
@@ -123,18 +126,20 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
     assert 1 <= killed_at < LIMIT // SHARDS, f"the kill did not land part way ({killed_at} records)"
     assert first.returncode != 0
     assert _finished(shard1 / "episodes.jsonl") == LIMIT // SHARDS
+    kept = (shard0 / "episodes.jsonl").read_bytes()
 
     started = time.monotonic()
     again = _hplan(cluster, tmp_path, *sweep)
     print(f"sweep rerun: {time.monotonic() - started:.1f}s, resuming shard 0 from {killed_at} records")
     assert again.returncode == 0, again.stderr[-3000:]
     assert _finished(shard0 / "episodes.jsonl") == LIMIT // SHARDS
-    merged = _hplan(cluster, tmp_path, "merge", "--split", "valid_unseen", f"eval.num_shards={SHARDS}", *sharded)
+    assert (shard0 / "episodes.jsonl").read_bytes().startswith(kept)  # resumed after its records, not redone
+    merged = _hplan(cluster, tmp_path, "merge", "--split", SPLIT, f"eval.num_shards={SHARDS}", *sharded)
     assert merged.returncode == 0, merged.stderr
 
     for name in ("episodes.jsonl", "metrics.json"):
-        whole = (tmp_path / "one" / "eval" / "offline" / "no_hindsight-valid_unseen" / name).read_bytes()
-        assert (runs / "eval" / "offline" / "no_hindsight-valid_unseen" / name).read_bytes() == whole, name
+        whole = (eval_dir(compose(one), SPLIT) / name).read_bytes()
+        assert (eval_dir(compose(sharded), SPLIT) / name).read_bytes() == whole, name
 
     # both jobs (and the resumed one) recorded into one cache exactly the requests one process asks, each paid once
     shared, alone_cache = ResponseCache(cache), ResponseCache(tmp_path / "one.sqlite")
