@@ -137,3 +137,18 @@ def test_a_run_against_itself_and_per_task_type():
     assert out["a"].episodes == 15 and out["b"].episodes == 5
     with pytest.raises(ValueError):
         paired(Outcomes.of(records), Outcomes.of(records[::-1]))
+
+
+def test_the_console_table_shows_each_rate_with_its_interval():
+    from rich.console import Console
+
+    from hplan.cli import metrics_table
+
+    records = [record(f"t{i}", i % 4 == 0, s=1) for i in range(40)]
+    summary = {"overall": {"episodes": 40, "SR": 0.25, "GC": 0.5, "PLWSR": 0.2, "PLWGC": 0.4}, "by_task_type": {}}
+    metrics = {**summary, "ci": intervals(records)}
+    console = Console(width=150, record=True)
+    console.print(metrics_table(metrics, "eval"))
+    text = console.export_text()
+    lo, hi = metrics["ci"]["overall"]["SR"]
+    assert f"{100 * lo:.1f}–{100 * hi:.1f}" in text and "clustered by trial" in text

@@ -473,7 +473,7 @@ def test_failures_table_counts_and_shares_per_planner_and_split(tmp_path):
     assert df.loc["failure_budget", "hindsight valid_seen"] == 4 and df.loc["all", "hindsight valid_seen"] == 8
     assert df.loc["failure_budget", "hindsight valid_seen share"] == 50.0
     assert df.loc["stopped_early", "open_loop valid_seen share"] == 50.0
-    assert "oracle valid_seen" not in df.columns and "left out oracle-valid_seen" in str(prov)
+    assert "oracle valid_seen" not in df.columns and "oracle-valid_seen have no failure categories" in str(prov)
     md = tables.write_table("failures", df, prov, tmp_path / "out")[0].read_text()
     assert "| failure_budget | 4 (50.0 %) | 0 (0.0 %) |" in md
     assert "wrong_receptacle: the object was meant for another receptacle" in md

@@ -106,13 +106,14 @@ def pct(x: float | None) -> str:
 def metrics_table(metrics: dict[str, Any], title: str) -> Table:
     """The metrics overall and per task type, each with its 95 % interval where the run has them (eval)."""
     ci = metrics.get("ci")
-    table = Table(title=title, title_justify="left", caption=ci and f"[lo, hi]: {ci['method']}", caption_justify="left")
+    caption = ci and f"below each rate: its {ci['method']}"
+    table = Table(title=title, title_justify="left", caption=caption, caption_justify="left")
     for col in ("task type", "episodes", "SR %", "GC %", "PLWSR %", "PLWGC %"):
         table.add_column(col, justify="left" if col == "task type" else "right")
     rows = [*metrics["by_task_type"].items(), ("all", metrics["overall"])]
     for name, m in rows:
         bounds = (ci["overall"] if name == "all" else ci["by_task_type"].get(name, {})) if ci else {}
-        cells = [pct(m[k]) + (f" [{pct(b[0])}, {pct(b[1])}]" if (b := bounds.get(k)) else "") for k in METRICS]
+        cells = [pct(m[k]) + (f"\n{100 * b[0]:.1f}–{100 * b[1]:.1f}" if (b := bounds.get(k)) else "") for k in METRICS]
         table.add_row(name, str(m["episodes"]), *cells, style="bold" if name == "all" else None)
     return table
 

@@ -180,12 +180,7 @@ class Provenance:
                 f"note: {', '.join(partial)} ran fewer episodes than their split holds (eval.limit or shards): "
                 "their figures are of those episodes only"
             )
-        bare = [r.name for r in self.runs if "ci" not in r.metrics]
-        if bare:
-            out.append(
-                f"note: {', '.join(bare)} have no intervals (made before hplan computed them): run their "
-                "`hplan eval` again, which reuses every episode and rewrites metrics.json"
-            )
+        out += _made_before([r for r in self.runs if "ci" not in r.metrics], "intervals")
         commits = {r.metrics.get("git_commit", "unknown") for r in self.runs}
         if len(commits) > 1:
             out.append(f"note: the runs were made at different git commits ({', '.join(sorted(commits))})")
@@ -207,6 +202,16 @@ def executor_label(metrics: Mapping[str, Any]) -> str:
     """The executor settings of a run, `key=value` in the order metrics.json gives them."""
     executor = metrics.get("executor") or {}
     return ", ".join(f"{k}={v}" for k, v in executor.items()) or "unknown"
+
+
+def _made_before(runs: Sequence[Run], what: str) -> list[str]:
+    """A note naming the runs made before hplan recorded `what`, and how to add it without losing work."""
+    if not runs:
+        return []
+    return [
+        f"note: {', '.join(r.name for r in runs)} have no {what}: made before hplan recorded them; run their "
+        "`hplan eval` again, which reuses every episode and rewrites metrics.json"
+    ]
 
 
 def _episodes(metrics: Mapping[str, Any]) -> Any:
@@ -634,15 +639,6 @@ def _runs_present(eval_dir: Path, splits: Sequence[str]) -> list[Run]:
     return runs
 
 
-def _rerun_note(runs: Sequence[Run], what: str) -> list[str]:
-    return (
-        [f"left out {', '.join(r.name for r in runs)}: made before hplan recorded {what}; run their `hplan eval` "
-         "again, which reuses every episode and rewrites metrics.json"]
-        if runs
-        else []
-    )  # fmt: skip
-
-
 def failures(eval_dir: Path | str = "runs/eval", splits: Sequence[str] = SPLITS) -> tuple[pd.DataFrame, Provenance]:
     """Why episodes fail: per category (hplan.failures), each run's count of episodes and their share (%),
     for every planner with a run under `eval_dir`."""
@@ -661,7 +657,7 @@ def failures(eval_dir: Path | str = "runs/eval", splits: Sequence[str] = SPLITS)
         "each episode's category: the first rule that holds, read from its record and its goal (hplan.failures); "
         "count (share of the run's episodes, %)",
         *(f"{name}: {rule}" for name, rule in CATEGORIES.items()),
-        *_rerun_note([r for r in runs if "failures" not in r.metrics], "failure categories"),
+        *_made_before([r for r in runs if "failures" not in r.metrics], "failure categories (left out here)"),
     ]
     title = "Failures: episodes per failure category, per planner and split, made by hplan.tables.failures"
     return df, Provenance(title, shown, notes)
