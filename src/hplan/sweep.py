@@ -37,7 +37,7 @@ def jobs(overrides: list[str]) -> list[list[str]]:
         return [job for batch in BasicSweeper.split_arguments(parsed, None) for job in batch]
     except HydraException as exc:
         first = str(exc).strip().splitlines()[0]
-        raise UsageError(f"invalid sweep override ({first}); see `conf/` for the valid keys") from None
+        raise UsageError(f"invalid sweep override ({first}); see `hplan config groups`, `hplan config show`") from None
 
 
 def run_sweep(overrides: list[str]) -> None:
