@@ -115,8 +115,9 @@ def test_category_of_a_constructed_record(expected):
         ("pick_clean_then_place_in_recep", {**SIMPLE, "object_target": "ButterKnife", "parent_target": "Drawer"},
          [step("ToggleObjectOn : Faucet"), step("PickupObject : ButterKnife"), step("PutObject : Drawer"), STOP],
          "missing_state_change"),
-        # a knife picked up for slicing is not a wrong object
+        # a knife picked up for slicing is not a wrong object; for a task with nothing to slice it is
         ("pick_heat_then_place_in_recep", HEAT_SLICED, [step("PickupObject : Knife"), STOP], "stopped_early"),
+        ("pick_and_place_simple", SIMPLE, [step("PickupObject : ButterKnife", False, "blocked")] * 10, "wrong_object"),
         # stack: the ladle went into the pan, the pan onto a counter instead of the sink basin
         ("pick_and_place_with_movable_recep", STACK,
          [step("PickupObject : Ladle"), step("PutObject : Pan"), step("PickupObject : Pan"),

@@ -18,7 +18,8 @@ one the trace assumes. The rules, first match wins (CATEGORIES says each in a li
    receptacle, lamp, or the sink basin / microwave / fridge of its state change) not found, and no
    sub-goal on that type ever succeeded.
 5. wrong_object: the task's object (for a sliced task, the whole object or a slice) was never picked up, and
-   the planner tried to pick up another (knives and the movable receptacle aside), failed or not.
+   the planner tried to pick up another (the movable receptacle, and for a sliced task a knife, aside), failed
+   or not.
 6. wrong_receptacle: the planner tried to put the object somewhere other than the task's receptacle (a stack
    task: its movable receptacle) or the sink basin / microwave / fridge of its state change, failed or not,
    and it never got there (or the movable receptacle never reached the task's receptacle).
@@ -144,7 +145,8 @@ def category(record: Mapping[str, Any], task_type: str, pddl: Mapping[str, Any])
     if any(any(_is(seen, n) for n in wanted) and seen not in t.acted_on for seen in t.not_found):
         return "object_not_found"
     if not any(_is(p, obj) for p in t.picked):
-        others = [p for p in t.tried_pick if p not in KNIVES and not _is(p, mrecep)]
+        tools = KNIVES if pddl.get("object_sliced") else frozenset()
+        others = [p for p in t.tried_pick if p not in tools and not _is(p, mrecep)]
         return "wrong_object" if others else _ending(record)
     # where things must go: the object onto the receptacle, or (stack) into the movable one and that onto it
     legs = [(obj, mrecep), (mrecep, parent)] if mrecep else [(obj, parent)] if parent else []
