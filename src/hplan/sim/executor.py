@@ -380,5 +380,4 @@ def start_episode(trial: Trial, root: Path, cfg: ExecutorConfig | DictConfig, se
 
 @lru_cache(maxsize=64)
 def _initial_world(trial: Trial, root: str) -> World:
-    expert_ids = tuple((s.action, s.instance) for s in trial.expert if s.instance)
-    return build_world(trial.scene, Path(root), expert_ids)
+    return build_world(trial, Path(root))

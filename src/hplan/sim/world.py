@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
-from hplan.alfred.dataset import SceneSpec, read_layout
+from hplan.alfred.dataset import Trial, read_layout
 from hplan.alfred.vocab import (
     MOVABLE_RECEPTACLES,
     OPENABLE,
@@ -25,10 +25,34 @@ from hplan.alfred.vocab import (
     type_of_id,
 )
 
-# An object whose pose lies this close (metres) to an openable receptacle's position is inside it; others
-# go on the nearest compatible open surface. Measured on the valid splits against the expert's recorded
-# pickup sources (67 % agree; the task's own objects always use the recorded source).
-INSIDE_OPENABLE_M = 0.2
+# Where an object can lie in or on a fixed receptacle of each type, from the receptacle's position (its
+# objectId): (greatest horizontal distance, lowest and highest height above it), metres. Measured on the
+# expert's first pickups of all splits, each pose against the nearest instance of its recorded source type:
+# each bound holds 95 % of them (types with under 20 pickups use DEFAULT_REACH). A pose within no reach
+# lies on nothing ALFRED counts as a receptacle (the floor, a sink's rim, a stand).
+REACH: dict[str, tuple[float, float, float]] = {
+    "ArmChair": (0.43, 0.29, 0.68),
+    "BathtubBasin": (1.01, -0.44, 0.78),
+    "Bed": (0.95, 0.43, 0.80),
+    "Cabinet": (0.54, -0.50, -0.17),
+    "CoffeeMachine": (0.25, 0.04, 0.08),
+    "CoffeeTable": (0.52, 0.28, 0.61),
+    "CounterTop": (2.03, -0.04, 0.20),
+    "Desk": (0.91, 0.00, 0.98),
+    "DiningTable": (0.75, -0.02, 1.03),
+    "Drawer": (0.37, -0.08, -0.01),
+    "Dresser": (0.72, 0.27, 1.23),
+    "Fridge": (0.32, 0.35, 1.52),
+    "GarbageCan": (0.13, 0.03, 0.24),
+    "Microwave": (0.21, 0.10, 0.17),
+    "Shelf": (0.72, -0.11, 0.15),
+    "SideTable": (0.45, -0.03, 0.88),
+    "SinkBasin": (0.45, -0.20, 0.06),
+    "Sofa": (0.89, 0.33, 0.75),
+    "StoveBurner": (0.46, 0.00, 0.03),
+    "Toilet": (0.49, 0.95, 1.06),
+}
+DEFAULT_REACH = (0.5, -0.25, 1.25)
 # A pose this close horizontally to a movable receptacle's pose and above it is inside it (pre-stacked).
 IN_MOVABLE_XZ_M = 0.12
 
@@ -138,18 +162,19 @@ def _coords(object_id: str) -> tuple[float, float, float]:
     return float(x), float(y), float(z)
 
 
-def build_world(scene: SceneSpec, root: Path, expert_ids: tuple[tuple[str, str], ...] = ()) -> World:
+def build_world(trial: Trial, root: Path) -> World:
     """The initial symbolic state of a trial's scene.
 
     Instances: the receptacles of the layout's openable.json (with the pose to interact from), the movable
     objects of `object_poses`, the fixed objects the trajectory names (lamps, faucets, ...), and one
     unlocated instance for every other type the layout lists. Containment: the expert's recorded pickup
     source (and, when the expert opened one instance of that type just before, that instance) for the
-    objects it picks; for the rest, an openable receptacle the pose lies in, else the nearest compatible
-    open surface, with pre-stacked objects inside their movable receptacle.
-
-    `expert_ids` are (action, instance) pairs of the expert's interactions, used only to tell which
-    instance of a source type the expert opened before a pickup."""
+    objects it picks, and none for those it picks with no source; the receptacle the expert had opened for
+    an object it slices without picking it up; for the rest, the compatible receptacle whose reach holds
+    the pose (`REACH`), with pre-stacked objects inside their movable receptacle. The expert's plan has the
+    last word: what it shows of the start (`starts_in`, `_absent`) overrides the poses."""
+    scene = trial.scene
+    expert_ids = tuple((s.action, s.instance) for s in trial.expert if s.instance)
     types, receptacles = _layout(str(root), scene.floor_plan)
     objects: dict[str, Obj] = {}
     for rid, sx, sz in receptacles:
@@ -183,7 +208,25 @@ def build_world(scene: SceneSpec, root: Path, expert_ids: tuple[tuple[str, str],
         parent = _nearest(objects[oid], inside) if oid in objects else None
         if parent is not None:
             objects[oid].parent = parent.id
+    absent = _absent(trial)
+    for o in objects.values():
+        if o.type == absent[0] and any(objects[r].type == absent[1] for r in world.ancestors(o.id)):
+            o.parent = None
     return world
+
+
+def _absent(trial: Trial) -> tuple[str, str]:
+    """(object type, receptacle type) of which no instance starts in one, as the expert's plan shows: ALFRED's
+    planner puts the object (in a movable task the movable receptacle) into the parent because none lies in
+    one yet; had one, a shorter plan would do. Of the 2957 objects of the task's type the expert picks in
+    unsliced pick-and-place tasks (one object or two) and the 988 movable receptacles it picks in movable
+    tasks none comes from the parent type, against 954 of the 2900 objects it picks in the clean, heat, cool
+    and movable tasks, where an object in the parent is not yet the goal."""
+    if trial.task_type == "pick_and_place_with_movable_recep":
+        return str(trial.pddl["mrecep_target"]), str(trial.pddl["parent_target"])
+    if trial.task_type in ("pick_and_place_simple", "pick_two_obj_and_place") and not trial.pddl["object_sliced"]:
+        return str(trial.pddl["object_target"]), str(trial.pddl["parent_target"])
+    return "", ""
 
 
 def _add_faucets(objects: dict[str, Obj]) -> None:
@@ -220,8 +263,9 @@ def _nearest(obj: Obj, candidates: list[Obj]) -> Obj | None:
     return min(candidates, key=lambda r: (math.dist((obj.x, obj.y, obj.z), (r.x, r.y, r.z)), r.id), default=None)
 
 
-def _opened_before_pickup(expert_ids: tuple[tuple[str, str], ...]) -> dict[str, list[str]]:
-    """For each picked instance, the instances the expert had opened (and not closed) at that moment."""
+def _opened_before(expert_ids: tuple[tuple[str, str], ...]) -> dict[str, list[str]]:
+    """For each instance the expert picks up or slices, the instances it had opened (and not closed) when it
+    first did."""
     open_now: list[str] = []
     out: dict[str, list[str]] = {}
     for action, oid in expert_ids:
@@ -229,7 +273,7 @@ def _opened_before_pickup(expert_ids: tuple[tuple[str, str], ...]) -> dict[str, 
             open_now.append(oid)
         elif action == "CloseObject" and oid in open_now:
             open_now.remove(oid)
-        elif action == "PickupObject":
+        elif action in ("PickupObject", "SliceObject"):
             out.setdefault(oid, list(open_now))
     return out
 
@@ -238,22 +282,22 @@ def _place(world: World, sources: dict[str, str], expert_ids: tuple[tuple[str, s
     objs = world.objects
     fixed = [o for o in objs.values() if o.receptacle and not o.pickupable and o.located]
     movables = [o for o in objs.values() if o.type in MOVABLE_RECEPTACLES]
-    opened = _opened_before_pickup(expert_ids)
+    opened = _opened_before(expert_ids)
     picked = {oid for action, oid in expert_ids if action == "PickupObject"}
     for o in objs.values():
         if not o.pickupable:
             continue
         src = sources.get(o.id)
+        was_open = [objs[r] for r in opened.get(o.id, []) if r in objs and src in (None, objs[r].type)]
         if src is None and o.id in picked:
             parent = None  # the expert's pickup names no receptacle: it stands on none (the floor, a sink's rim)
         elif src is not None:
-            was_open = [objs[r] for r in opened.get(o.id, []) if r in objs and objs[r].type == src]
             same = was_open or [r for r in objs.values() if r.type == src and r.receptacle and r is not o]
             parent = _nearest(o, same)
             if parent is not None and parent.openable and not was_open:
                 parent.is_open = True  # the expert took it out without opening: it stood open
-        else:
-            parent = _inside_movable(o, movables) or _default_parent(o, fixed)
+        else:  # sliced where it lies, in what the expert opened for it, or a distractor
+            parent = _nearest(o, was_open) or _inside_movable(o, movables) or _default_parent(o, fixed)
         o.parent = parent.id if parent is not None else None
     # A movable receptacle never ends up inside what it holds.
     for o in objs.values():
@@ -274,8 +318,11 @@ def _inside_movable(o: Obj, movables: list[Obj]) -> Obj | None:
 
 
 def _default_parent(o: Obj, fixed: list[Obj]) -> Obj | None:
-    compatible = [r for r in fixed if accepts(r.type, o.type)]
-    closed = [r for r in compatible if r.openable and math.dist((o.x, o.y, o.z), (r.x, r.y, r.z)) < INSIDE_OPENABLE_M]
-    if closed:
-        return _nearest(o, closed)
-    return _nearest(o, [r for r in compatible if not r.openable])
+    """The compatible receptacle whose reach holds the pose, the nearest (horizontally) if several do."""
+    within = [r for r in fixed if accepts(r.type, o.type) and _within_reach(o, r)]
+    return min(within, key=lambda r: (math.hypot(r.x - o.x, r.z - o.z), r.id), default=None)
+
+
+def _within_reach(o: Obj, r: Obj) -> bool:
+    far, low, high = REACH.get(r.type, DEFAULT_REACH)
+    return math.hypot(r.x - o.x, r.z - o.z) <= far and low <= o.y - r.y <= high
