@@ -149,7 +149,9 @@ def main(
 def replay(
     ctx: typer.Context,
     split: str = typer.Option("valid_unseen", help="A split of the split file."),
-    plan: str = typer.Option("expert", help="expert (the expert's instances) or expert-types (types only)."),
+    plan: str = typer.Option(
+        "expert", help="expert (the expert's instances), expert-types (types only) or stop (Stop at once)."
+    ),
     name: str = typer.Option(None, help="The run's name under runs/replay/ (default: <split>-<plan>)."),
     limit: int = typer.Option(None, min=1, help="Only the first N episodes."),
     overwrite: bool = typer.Option(False, help="Replace an existing run of that name."),

@@ -2,7 +2,8 @@
 
 `expert` replays the rollout with the instances the expert used (a check of the executor's semantics and
 the metrics: every episode should succeed); `expert-types` replays it as type-level sub-goals only, exactly
-what a planner can say, so its SR is the ceiling of any planner in this executor.
+what a planner can say, so its SR is the ceiling of any planner in this executor; `stop` stops at once, the
+trivial baseline (it succeeds only where the world starts solved).
 """
 
 from __future__ import annotations
@@ -15,24 +16,30 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from hplan.alfred.dataset import Episode
+from hplan.alfred.dataset import Episode, Trial
 from hplan.alfred.goals import goal_conditions
 from hplan.alfred.metrics import EpisodeScore, summarize
+from hplan.alfred.rollout import STOP, Subgoal
 from hplan.artifacts import header, run_folder, write_json, write_jsonl
 from hplan.errors import UsageError
 from hplan.sim.executor import start_episode
 
-PLANS = ("expert", "expert-types")
+# Each plan's rollout of a trial.
+PLANS: dict[str, Callable[[Trial], tuple[Subgoal, ...]]] = {
+    "expert": lambda trial: trial.expert,
+    "expert-types": lambda trial: tuple(s.typed() for s in trial.expert),
+    "stop": lambda trial: (STOP,),
+}
 
 
 def replay_episode(episode: Episode, root: Path, executor_cfg: Any, plan: str) -> dict[str, Any]:
     """One episode's record: its ids, the rollout, feedback per step, final conditions and budgets."""
     ex = start_episode(episode.trial, root, executor_cfg, episode.id)
     steps = []
-    for subgoal in episode.trial.expert:
+    for subgoal in PLANS[plan](episode.trial):
         if ex.done:
             break
-        feedback = ex.step(subgoal if plan == "expert" else subgoal.typed())
+        feedback = ex.step(subgoal)
         steps.append({"subgoal": str(subgoal), **asdict(feedback)})
     satisfied, total = goal_conditions(episode.trial.task_type, episode.trial.pddl, ex.world)
     return {
