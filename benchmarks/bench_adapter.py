@@ -15,13 +15,13 @@ from hplan.llm.prompt import Prompt, Sample, parse_pddl
 from hplan.pool import as_sample, choose, sample_record
 from hplan.retrieval import Retriever, load_encoder
 from hplan.sim.executor import start_episode
-from hplan.stages.pipeline import episodes
+from hplan.stages.pipeline import environment, episodes
 
 
 def main(splits: list[str]) -> None:
     cfg = compose()
     root, executor = Path(cfg.data.root), ExecutorConfig(**cfg.executor)
-    pool = [as_sample(sample_record(e, root, executor)) for e in choose(episodes(cfg, "train"), 20, 0)]
+    pool = [as_sample(sample_record(e, environment(cfg))) for e in choose(episodes(cfg, "train"), 20, 0)]
     encoder = load_encoder(cfg.encoder.model, cfg.encoder.cache_dir)
     learner = OfflineBackend(encoder).learner
     with tempfile.TemporaryDirectory() as tmp:

@@ -26,7 +26,7 @@ ENCODE = """
 import json, sys, time
 from pathlib import Path
 from hplan.config import compose
-from hplan.stages.pipeline import episodes
+from hplan.stages.pipeline import environment, episodes
 from hplan.pool import choose
 cfg = compose([f"data.cache_dir={sys.argv[2]}"])
 pool = [e.task_desc for e in choose(episodes(cfg, "train"), 20, 0)]
@@ -51,10 +51,10 @@ from hplan.planner.examples import gt_critic_samples
 from hplan.pool import as_sample, choose, sample_record
 from hplan.retrieval import Retriever, load_encoder
 from hplan.config import ExecutorConfig
-from hplan.stages.pipeline import episodes
+from hplan.stages.pipeline import environment, episodes
 cfg = compose([f"data.cache_dir={sys.argv[2]}"])
 train = episodes(cfg, "train")
-pool = [as_sample(sample_record(e, Path(cfg.data.root), ExecutorConfig(**cfg.executor))) for e in choose(train, 20, 0)]
+pool = [as_sample(sample_record(e, environment(cfg))) for e in choose(train, 20, 0)]
 encoder = load_encoder(cache_dir=sys.argv[1] + "/encoders")
 retriever = Retriever(encoder, [s.task for s in pool], range(len(pool)), sys.argv[1] + "/pool.npy")
 queries = [s for s in pool]

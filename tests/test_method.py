@@ -25,7 +25,7 @@ from hplan.llm.prompt import (
     parse_value,
 )
 from hplan.llm.server import LoopbackServer
-from hplan.planner.agents import legal
+from hplan.planner.base import legal
 from hplan.planner.examples import gt_critic_samples
 from hplan.pool import as_sample
 from hplan.retrieval import LegalSpaceMapper, load_encoder
@@ -163,7 +163,7 @@ def test_ground_truth_critic_samples_are_valued_over_the_whole_task():
 
 def _planner_prompts(base, prompts) -> list[Prompt]:
     for overrides in (
-        ["planner=hindsight", "planner.generator=llm", "planner.name=hindsight-gen"],
+        ["planner=hindsight", "planner/generator=llm", "planner.name=hindsight-gen"],
         ["planner=no_adapter"],
         ["planner=llm_planner", "planner.step_instructions=true", "planner.name=low-inst"],
     ):

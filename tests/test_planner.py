@@ -87,7 +87,7 @@ def test_eval_refuses_a_log_of_another_config(base):
 
 
 def test_llm_generator_predicts_results_the_critic_sees(base, prompts):
-    cfg = compose([*base, "planner.generator=llm", "eval.limit=2", "planner.name=llm-generator"])
+    cfg = compose([*base, "planner/generator=llm", "eval.limit=2", "planner.name=llm-generator"])
     metrics = pipeline.evaluate(cfg, "valid_unseen")
     assert metrics["llm_calls"]["per_episode_mean"]["generator"] > 0
     generated = [p for p in prompts if p.role == "generator"]

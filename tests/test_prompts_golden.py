@@ -18,7 +18,7 @@ from hplan.alfred.dataset import Episode, load_episodes
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import Subgoal
 from hplan.llm.prompt import HINDSIGHT_ROLES, PLANNER_ROLES, Prompt, Sample, Step
-from hplan.planner.agents import state_text
+from hplan.planner.beam import state_text
 from hplan.planner.examples import gt_critic_samples
 
 GOLDEN = Path(__file__).parent / "golden" / "prompts"

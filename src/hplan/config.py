@@ -17,7 +17,7 @@ import math
 import os
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import get_args, get_type_hints
+from typing import Any, get_args, get_type_hints
 
 from hydra import compose as hydra_compose
 from hydra import initialize_config_dir
@@ -25,7 +25,8 @@ from hydra.core.config_loader import ConfigLoader
 from hydra.core.config_store import ConfigStore
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.object_type import ObjectType
-from hydra.errors import HydraException
+from hydra.errors import HydraException, InstantiationException
+from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, OmegaConfBaseException
 
@@ -70,6 +71,9 @@ class LLMConfig:
     max_retries: int = 6
     concurrency: int = 8
     max_cost_usd: float | None = None
+    # USD per million prompt / completion tokens, for a model litellm has no price for (both or neither)
+    price_in_per_mtok: float | None = None
+    price_out_per_mtok: float | None = None
     cache_path: str | None = None
     cache_sampled: bool = False
     temperature: float = 0.0
@@ -79,24 +83,6 @@ class LLMConfig:
 class EncoderConfig:
     model: str = "all-MiniLM-L6-v2"  # the packaged default, a local path, or a hub name
     cache_dir: str = "data/cache/encoders"
-
-
-@dataclass
-class PlannerConfig:
-    name: str = "hindsight"
-    kind: str = "hindsight"  # hindsight (closed-loop beam search) | llm_planner | oracle
-    adapter: bool = True  # predict the PDDL arguments and give them to the actors and critic
-    hindsight: bool = True  # Actor_hind and hindsight critic samples
-    replan: bool = True  # llm_planner: re-plan after a failed sub-goal (false: open loop)
-    step_instructions: bool = False  # llm_planner: give it the annotation's step-by-step instructions
-    generator: str = "symbolic"  # ψ: symbolic (the planner's belief: the action succeeds) | llm (a prompt)
-    breadth: int = 2  # B
-    width: int = 2  # W: proposals per beam node, split over the actors
-    depth: int = 2  # U
-    k_adapter: int = 5
-    k_actor: int = 2
-    k_critic: int = 2
-    max_planning_steps: int = 30
 
 
 @dataclass
@@ -115,6 +101,7 @@ class CollectConfig:
 @dataclass
 class RelabelConfig:
     path: str = "data/pools/hind-offline.jsonl"
+    require_replay: bool = False  # keep only the relabeled rollouts that replay to success (the paper keeps all)
 
 
 @dataclass
@@ -133,7 +120,7 @@ class Config:
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     llm: LLMConfig = field(default_factory=LLMConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    planner: Any = None  # a planner component: `_target_` and its parameters (conf/planner/<name>.yaml)
     pool: PoolConfig = field(default_factory=PoolConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     relabel: RelabelConfig = field(default_factory=RelabelConfig)
@@ -266,14 +253,9 @@ RANGES: dict[str, Range] = {
     "llm.max_retries": NON_NEGATIVE,
     "llm.concurrency": AT_LEAST_ONE,
     "llm.max_cost_usd": NON_NEGATIVE,
+    "llm.price_in_per_mtok": NON_NEGATIVE,
+    "llm.price_out_per_mtok": NON_NEGATIVE,
     "llm.temperature": Range(0, 2),  # OpenAI's range
-    "planner.breadth": AT_LEAST_ONE,
-    "planner.width": AT_LEAST_ONE,
-    "planner.depth": AT_LEAST_ONE,
-    "planner.k_adapter": AT_LEAST_ONE,
-    "planner.k_actor": AT_LEAST_ONE,
-    "planner.k_critic": AT_LEAST_ONE,
-    "planner.max_planning_steps": AT_LEAST_ONE,
     "pool.per_type": AT_LEAST_ONE,
     "pool.seed": NON_NEGATIVE,
     "collect.limit": AT_LEAST_ONE,
@@ -284,8 +266,6 @@ RANGES: dict[str, Range] = {
 }
 
 CHOICES: dict[str, tuple[str, ...]] = {
-    "planner.kind": ("hindsight", "llm_planner", "oracle"),
-    "planner.generator": ("symbolic", "llm"),
     "llm.backend": ("offline", "litellm"),
 }
 
@@ -307,8 +287,9 @@ def numeric_fields(schema: type = Config, prefix: str = "") -> dict[str, tuple[t
 
 
 def validate(cfg: DictConfig) -> None:
-    """What the types alone cannot express: every numeric field within its range, the named choices, and a
-    shard within the shards. One UsageError (exit 2) names the first field that is out, with its range."""
+    """What the types alone cannot express: every numeric field within its range, the named choices, a shard
+    within the shards, and a planner its class accepts. One UsageError (exit 2) names the first field that
+    is out, with its range."""
     for key, (kind, nullable) in numeric_fields().items():
         value = OmegaConf.select(cfg, key)
         if not (nullable if value is None else RANGES[key].holds(value)):
@@ -318,8 +299,31 @@ def validate(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         if value not in choices:
             _refuse(key, value, f"must be one of {', '.join(choices)}")
+    if (cfg.llm.price_in_per_mtok is None) != (cfg.llm.price_out_per_mtok is None):
+        unset = "in" if cfg.llm.price_in_per_mtok is None else "out"
+        _refuse(f"llm.price_{unset}_per_mtok", "null", "must be set with the other price (USD per million tokens)")
     if cfg.eval.shard >= cfg.eval.num_shards:
         _refuse("eval.shard", cfg.eval.shard, f"must be an integer >= 0 and < eval.num_shards ({cfg.eval.num_shards})")
+    build(cfg.planner, "planner")  # its parameters are checked by the planner itself
+
+
+def check_field(key: str, value: object, kind: type, allowed: Range) -> None:
+    """A component's parameter (a planner's width, say), checked when the component is built, with the same
+    message as `validate`."""
+    if not isinstance(value, kind) or isinstance(value, bool) or not allowed.holds(float(value)):  # type: ignore[arg-type]
+        _refuse(key, value, f"must be {'an integer' if kind is int else 'a finite number'} {allowed}")
+
+
+def build(node: DictConfig, key: str) -> Any:
+    """The component a config node describes (`_target_` and its parameters), built by Hydra's instantiate;
+    a parameter it does not take or refuses ends in one UsageError naming `key`."""
+    try:
+        return instantiate(node)
+    except InstantiationException as exc:
+        if isinstance(exc.__cause__, UsageError):
+            raise exc.__cause__ from None
+        first = str(exc.__cause__ or exc).strip().splitlines()[0]
+        raise UsageError(f"invalid {key} config ({first}): see `hplan config show` for its keys") from None
 
 
 def check_at_most(key: str, value: int, most: int, why: str) -> None:

@@ -8,16 +8,15 @@ executor's feedback. Samples are plain JSON records so that stages talk through 
 from __future__ import annotations
 
 import random
-from pathlib import Path
 from typing import Any
 
 from hplan.alfred.dataset import Episode
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import Subgoal
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.config import ExecutorConfig, check_at_most
+from hplan.config import check_at_most
+from hplan.env import Environment, run_subgoals
 from hplan.llm.prompt import Sample, Step
-from hplan.sim.executor import start_episode
 
 
 def choose(episodes: list[Episode], per_type: int, seed: int) -> list[Episode]:
@@ -37,13 +36,11 @@ def choose(episodes: list[Episode], per_type: int, seed: int) -> list[Episode]:
     return chosen
 
 
-def sample_record(episode: Episode, root: Path, executor: ExecutorConfig) -> dict[str, Any]:
-    """The ground-truth sample of an episode: the expert's rollout run through the executor."""
-    ex = start_episode(episode.trial, root, executor, episode.id)
-    steps = []
-    for subgoal in episode.trial.expert:
-        feedback = ex.step(subgoal)
-        steps.append({"subgoal": str(subgoal), "feedback": feedback.message})
+def sample_record(episode: Episode, env: Environment) -> dict[str, Any]:
+    """The ground-truth sample of an episode: the expert's rollout run through the environment."""
+    world = env.start(episode)
+    feedback = run_subgoals(world, list(episode.trial.expert))
+    steps = [{"subgoal": str(g), "feedback": f.message} for g, f in zip(episode.trial.expert, feedback, strict=False)]
     pddl = PddlArgs.of_trial(episode.trial)
     return {
         "kind": "sample",
@@ -53,7 +50,7 @@ def sample_record(episode: Episode, root: Path, executor: ExecutorConfig) -> dic
         "high_descs": list(episode.high_descs),
         "task_renamed": pddl.task_text(),
         "pddl": pddl.as_dict(),
-        "seen": ex.seen_types(),
+        "seen": list(world.seen()),
         "steps": steps,
     }
 

@@ -17,19 +17,16 @@ a filter on the actor samples the planner sees.
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 from hplan.alfred.dataset import Episode
-from hplan.alfred.goals import goal_conditions
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import STOP, Subgoal
-from hplan.config import ExecutorConfig
+from hplan.env import Environment, run_subgoals
 from hplan.llm.client import LLM, Calls
 from hplan.llm.prompt import Prompt, Sample, Step, parse_actions, parse_critic, parse_think
-from hplan.planner.agents import legal
+from hplan.planner.base import legal
 from hplan.retrieval import LegalSpaceMapper
-from hplan.sim.executor import start_episode
 
 
 def attempt_of(rollout: dict[str, Any]) -> tuple[Step, ...]:
@@ -39,15 +36,11 @@ def attempt_of(rollout: dict[str, Any]) -> tuple[Step, ...]:
     return steps[:-1] if steps and steps[-1].subgoal.action == "Stop" else steps
 
 
-def replay(episode: Episode, root: Path, executor: ExecutorConfig, subgoals: list[Subgoal]) -> dict[str, Any]:
-    """Does this rollout finish the task when the executor runs it from the episode's start?"""
-    ex = start_episode(episode.trial, root, executor, episode.id)
-    for g in subgoals:
-        if ex.done:
-            break
-        ex.step(g)
-    s, ts = goal_conditions(episode.trial.task_type, episode.trial.pddl, ex.world)
-    return {"success": s == ts, "satisfied": s, "total": ts}
+def replay(env: Environment, episode: Episode, subgoals: list[Subgoal]) -> dict[str, Any]:
+    """Does this rollout finish the task when the environment runs it from the episode's start?"""
+    world = env.start(episode)
+    run_subgoals(world, subgoals)
+    return world.score().as_dict()
 
 
 async def relabel(
@@ -56,8 +49,7 @@ async def relabel(
     sample: dict[str, Any],
     rollout: dict[str, Any],
     episode: Episode,
-    root: Path,
-    executor: ExecutorConfig,
+    env: Environment,
 ) -> list[dict[str, Any]]:
     """The hindsight actor sample and critic sample of one pool sample (`hplan pool`'s record) from the
     rollout collected on its task."""
@@ -91,7 +83,7 @@ async def relabel(
             "think": think,
             "completion": [str(g) for g in completion],
             "steps": as_steps + [{"subgoal": str(g), "feedback": "OK"} for g in completion],
-            "check": replay(episode, root, executor, body + completion),
+            "check": replay(env, episode, body + completion),
             "llm": calls.meter.as_dict(),
             "parse_failures": calls.parse_failures,
         },

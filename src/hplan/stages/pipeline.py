@@ -23,15 +23,16 @@ from omegaconf import DictConfig, OmegaConf
 from hplan.alfred.dataset import Episode, config_episodes
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.artifacts import JsonlLog, header, read_jsonl, run_folder, write_json, write_jsonl
-from hplan.config import ExecutorConfig, check_at_most
+from hplan.config import ExecutorConfig, build, check_at_most
 from hplan.errors import Interrupted, UsageError
 from hplan.evidence import evidence
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
 from hplan.llm.client import Models, describe
 from hplan.planner import hindsight
-from hplan.planner.agents import run_episode
+from hplan.planner.base import Context, Planner, run_episode
 from hplan.planner.examples import Library, build_library
 from hplan.pool import choose, sample_record
+from hplan.sim.environment import SymbolicEnvironment
 
 Tick = Callable[[dict[str, Any]], None]
 # What the results depend on: an artifact's header hashes exactly these, so where files go, caches, timeouts
@@ -62,6 +63,11 @@ def episodes(cfg: DictConfig, split: str) -> list[Episode]:
     return config_episodes(cfg.data, split)
 
 
+def environment(cfg: DictConfig) -> SymbolicEnvironment:
+    """The world the stages run episodes in: ALFRED's scenes in the symbolic executor."""
+    return SymbolicEnvironment(Path(cfg.data.root), ExecutorConfig(**cfg.executor))
+
+
 # --- pool -------------------------------------------------------------------------------------------
 
 
@@ -72,10 +78,10 @@ def make_pool(cfg: DictConfig) -> Path:
     head = header("pool", _node(cfg, "pool.per_type", "pool.seed", "executor", "data.split_file"))
     chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)
     log = JsonlLog(path, head, expected=len(chosen))
-    executor = ExecutorConfig(**cfg.executor)
+    env = environment(cfg)
     for e in chosen:
         if e.id not in log.done:
-            log.append(sample_record(e, Path(cfg.data.root), executor))
+            log.append(sample_record(e, env))
     return path
 
 
@@ -105,28 +111,27 @@ def library(cfg: DictConfig, models: Models, hindsight: bool) -> Library:
 # --- running episodes ---------------------------------------------------------------------------------
 
 
-def run_all(
-    cfg: DictConfig,
-    todo: list[Episode],
-    log: JsonlLog,
-    models: Models,
-    lib: Library | None,
-    leave_out: bool,
-    tick: Tick,
-) -> None:
+def context(cfg: DictConfig, models: Models, planner: Planner, leave_out: bool) -> Context:
+    """What the planner draws on: nothing for one that uses no examples (the oracle loads no model)."""
+    if not planner.uses_examples:
+        return Context()
+    return Context(models.llm, models.mapper, library(cfg, models, planner.uses_hindsight), leave_out)
+
+
+def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planner, ctx: Context, tick: Tick) -> None:
     """Run `todo` (up to eval.concurrency at once) and append each record whole, in episode order.
 
     An episode whose LLM calls exhaust their retries is recorded as errored (not as a task failure). The
     budget guard and Ctrl-C stop the run cleanly: the episodes in flight are dropped whole, to be rerun
     when the same command resumes."""
-    root = Path(cfg.data.root)
+    env = environment(cfg)
 
     async def main() -> None:
         size = cfg.eval.concurrency
         for start in range(0, len(todo), size):
             chunk = todo[start : start + size]
             results = await asyncio.gather(
-                *(run_episode(e, cfg, root, models, lib, leave_out) for e in chunk), return_exceptions=True
+                *(run_episode(planner, e, env, ctx) for e in chunk), return_exceptions=True
             )
             stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
             for episode, result in zip(chunk, results, strict=True):
@@ -159,11 +164,14 @@ def collect(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     # collect.limit takes the pool's task types in turn, so a small collection covers every type
     turns = sorted(range(len(gt)), key=lambda i: (sum(r["task_type"] == gt[i]["task_type"] for r in gt[:i]), i))
     todo = [by_id[gt[i]["episode_id"]] for i in turns][: cfg.collect.limit]
+    if "hindsight" not in cfg.planner:
+        raise UsageError(f"collect runs the Hindsight Planner or an ablation of it, not planner={cfg.planner.name}")
     ccfg = OmegaConf.merge(cfg, {"planner": {"hindsight": False, "name": "collect"}})
     out = Path(cfg.collect.dir) / "rollouts.jsonl"
     log = JsonlLog(out, header("collect", _node(ccfg, *RESULT_KEYS)), expected=len(todo))
-    models = Models(cfg)
-    run_all(ccfg, [e for e in todo if e.id not in log.done], log, models, library(cfg, models, False), True, tick)
+    planner = build(ccfg.planner, "planner")
+    ctx = context(cfg, Models(cfg), planner, leave_out=True)
+    run_all(ccfg, [e for e in todo if e.id not in log.done], log, planner, ctx, tick)
     return out
 
 
@@ -178,7 +186,7 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     by_task = {r["episode_id"]: r for r in read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")}
     train = {e.id: e for e in episodes(cfg, "train")}
     models = Models(cfg)
-    root, executor = Path(cfg.data.root), ExecutorConfig(**cfg.executor)
+    env = environment(cfg)
     out = Path(cfg.relabel.path)
     log = JsonlLog(
         out,
@@ -190,7 +198,7 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
         if r["episode_id"] + "#hindsight" in log.done or r.get("errored"):
             continue
         episode = train[r["episode_id"]]
-        job = hindsight.relabel(models.llm, models.mapper, by_task[r["episode_id"]], r, episode, root, executor)
+        job = hindsight.relabel(models.llm, models.mapper, by_task[r["episode_id"]], r, episode, env)
         log.append(*asyncio.run(job))  # its two records whole or neither
         tick(r)
     return out
@@ -216,7 +224,7 @@ def eval_episodes(cfg: DictConfig, split: str) -> list[Episode]:
 
 def eval_header(cfg: DictConfig, split: str) -> dict[str, Any]:
     keys = [*RESULT_KEYS]
-    if cfg.planner.kind == "hindsight" and cfg.planner.hindsight:
+    if build(cfg.planner, "planner").uses_hindsight:
         keys += ["collect.limit", "relabel.require_replay"]  # what the hindsight pool was made from
     return header("eval", _node(cfg, *keys), split=split, planner=cfg.planner.name)
 
@@ -237,10 +245,10 @@ def evaluate(cfg: DictConfig, split: str, tick: Tick = lambda r: None, retry_err
     for r in have.values():
         tick(r)
     models = Models(cfg)
-    hindsight = cfg.planner.kind == "hindsight" and cfg.planner.hindsight
-    lib = None if cfg.planner.kind == "oracle" else library(cfg, models, hindsight)
+    planner = build(cfg.planner, "planner")
+    ctx = context(cfg, models, planner, leave_out=False)
     started = time.time()
-    run_all(cfg, [e for e in eps if e.id not in done], log, models, lib, False, tick)
+    run_all(cfg, [e for e in eps if e.id not in done], log, planner, ctx, tick)
     order = {e.id: i for i, e in enumerate(eps)}
     records = sorted((r for i, r in latest(log.records).items() if i in order), key=lambda r: order[r["episode_id"]])
     metrics = eval_metrics(cfg, split, records, head)

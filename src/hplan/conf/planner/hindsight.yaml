@@ -1,6 +1,9 @@
 # The Hindsight Planner: Adapter + Actor_gt + Actor_hind + Critic, beam search B = W = U = 2 (the paper's).
+defaults:
+  - generator: symbolic   # ψ predicts the next state: symbolic (the planner's belief) | llm (planner/generator=llm)
+  - _self_
+_target_: hplan.planner.beam.HindsightPlanner
 name: hindsight
-kind: hindsight
 adapter: true
 hindsight: true
 breadth: 2
@@ -10,4 +13,3 @@ k_adapter: 5
 k_actor: 2
 k_critic: 2
 max_planning_steps: 30
-generator: symbolic   # ψ predicts the next state: symbolic (the planner's belief) | llm (a prompt)

@@ -1,0 +1,189 @@
+"""The Hindsight Planner (the paper's Algorithm 1) and its beam search.
+
+At every planning step the Adapter predicts the PDDL arguments from the instruction and the objects seen so
+far (K = 5 ground-truth examples); Actor_gt and Actor_hind (K = 2 ground-truth / hindsight examples each)
+propose W sub-goals between them; the generator ψ predicts each next state; the Critic (K = 2 critic
+examples) values each rollout; beam search (B, W, U) returns the first action of the best. The environment
+runs it, and the loop plans again from what it reports. Its ablations are YAML files: `no_adapter`
+(adapter: false), `no_hindsight` (hindsight: false: Actor_gt proposes all W, critic examples from D_gt).
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+from dataclasses import dataclass, field, replace
+
+from hplan.alfred.dataset import Episode
+from hplan.alfred.pddl import PddlArgs
+from hplan.alfred.rollout import STOP, Subgoal, belief
+from hplan.config import AT_LEAST_ONE, check_field
+from hplan.llm.client import Calls
+from hplan.llm.prompt import Prompt, Sample, Step, parse_actions, parse_feedback, parse_pddl, parse_value
+from hplan.planner.base import Context, Planner, Rollout, legal
+
+
+def state_text(steps: tuple[Step, ...]) -> str:
+    """The "history information" line: what is held and what is open."""
+    held, open_ = belief((s.subgoal, s.ok) for s in steps)
+    hand = f"You are holding a {held}." if held else "Your hand is empty."
+    opened = f" Open: {', '.join(open_)}." if open_ else " Nothing is open."
+    return hand + opened
+
+
+class Generator(abc.ABC):
+    """ψ: the predicted result of a proposed sub-goal, for the rollouts the Critic values."""
+
+    @abc.abstractmethod
+    async def predict(self, prompts: EpisodePrompts, query: Sample, action: Subgoal) -> str: ...
+
+
+class SymbolicGenerator(Generator):
+    """The planner's own belief: the action succeeds (`belief` then updates the hand and what is open)."""
+
+    async def predict(self, prompts: EpisodePrompts, query: Sample, action: Subgoal) -> str:
+        return "OK"
+
+
+class LLMGenerator(Generator):
+    """A prompt: the model predicts `>OK` or why the sub-goal would fail, from the ground-truth examples."""
+
+    async def predict(self, prompts: EpisodePrompts, query: Sample, action: Subgoal) -> str:
+        prompt = Prompt("generator", prompts.gt_examples, replace(query, proposal=action), knowledge=prompts.knowledge)
+        return await prompts.calls.ask(prompt, parse_feedback, "OK")
+
+
+@dataclass(frozen=True)
+class Node:
+    steps: tuple[Step, ...]
+    first: Subgoal | None
+    value: float
+
+    @property
+    def ended(self) -> bool:
+        return bool(self.steps) and self.steps[-1].subgoal.action == "Stop"
+
+
+@dataclass(frozen=True)
+class HindsightPlanner(Planner):
+    name: str = "hindsight"
+    adapter: bool = True  # predict the PDDL arguments and give them to the actors and critic
+    hindsight: bool = True  # Actor_hind and hindsight critic samples
+    breadth: int = 2  # B
+    width: int = 2  # W: proposals per beam node, split over the actors
+    depth: int = 2  # U
+    k_adapter: int = 5
+    k_actor: int = 2
+    k_critic: int = 2
+    max_planning_steps: int = 30
+    generator: Generator = field(default_factory=SymbolicGenerator)
+
+    def __post_init__(self) -> None:
+        for key in ("breadth", "width", "depth", "k_adapter", "k_actor", "k_critic", "max_planning_steps"):
+            check_field(f"planner.{key}", getattr(self, key), int, AT_LEAST_ONE)
+
+    @property
+    def uses_hindsight(self) -> bool:
+        return self.hindsight
+
+    async def run(self, episode: Episode, rollout: Rollout, ctx: Context) -> Calls:
+        prompts = EpisodePrompts(self, ctx, episode)
+        for _ in range(self.max_planning_steps):
+            seen = rollout.env.seen()
+            pddl = await prompts.adapt(seen)
+            action, trace = await prompts.search(pddl, seen, rollout.history)
+            rollout.execute(action, {"adapter": pddl.as_dict() if pddl else None, "search": trace})
+            if rollout.env.done:
+                break
+        return prompts.calls
+
+
+class EpisodePrompts:
+    """The Hindsight Planner's prompts in one episode (its examples retrieved once) and their replies."""
+
+    def __init__(self, planner: HindsightPlanner, ctx: Context, episode: Episode):
+        assert ctx.llm is not None and ctx.library is not None
+        self.planner = planner
+        self.calls = Calls(ctx.llm)
+        self.mapper = ctx.mapper
+        self.knowledge = planner.adapter
+        library = ctx.library
+        exclude = episode.trial.task if ctx.leave_out else None
+        self.task = task = episode.task_desc
+        self.adapter_examples = library.gt.nearest(task, planner.k_adapter, exclude)
+        self.gt_examples = library.gt.nearest(task, planner.k_actor, exclude)
+        self.hind_examples = library.hind_actor.nearest(task, planner.k_actor, exclude) if planner.hindsight else ()
+        critics = library.hind_critic if planner.hindsight else library.gt_critic
+        self.critic_examples = critics.nearest(task, planner.k_critic, exclude)
+
+    async def adapt(self, seen: tuple[str, ...]) -> PddlArgs | None:
+        if not self.planner.adapter:
+            return None
+        prompt = Prompt("adapter", self.adapter_examples, Sample(self.task, seen))
+        return await self.calls.ask(prompt, parse_pddl, PddlArgs())
+
+    def query(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> Sample:
+        return Sample(self.task, seen, pddl, steps, state=state_text(steps))
+
+    async def _actor(self, examples: tuple[Sample, ...], tag: str, n: int, query: Sample) -> list[Subgoal]:
+        """Up to n distinct actions from one reply that lists them (one call, whatever n: a model at
+        temperature 0 would give n identical samples)."""
+        if n < 1 or not examples:
+            return []
+        prompt = Prompt("actor", examples, query, knowledge=self.knowledge, n=n, tags=(tag,))
+        actions = await self.calls.ask(prompt, lambda t: parse_actions(t, stop_at_stop=False), [])
+        return list(dict.fromkeys(legal(self.mapper, g, query.seen) for g in actions))[:n]
+
+    async def propose(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> list[Subgoal]:
+        """W proposals, split over the actors (Actor_gt takes them all without hindsight), duplicates merged."""
+        query = self.query(pddl, seen, steps)
+        w = self.planner.width
+        n_hind = w // 2 if self.planner.hindsight and self.hind_examples else 0
+        gt, hind = await asyncio.gather(
+            self._actor(self.gt_examples, "gt", w - n_hind, query),
+            self._actor(self.hind_examples, "hindsight", n_hind, query),
+        )
+        return list(dict.fromkeys(gt + hind))
+
+    async def value(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> float:
+        if not self.critic_examples:
+            return 0.0
+        prompt = Prompt("critic", self.critic_examples, self.query(pddl, seen, steps), knowledge=self.knowledge)
+        a, b = await self.calls.ask(prompt, parse_value, (0, 1))
+        return a / b
+
+    async def search(
+        self, pddl: PddlArgs | None, seen: tuple[str, ...], history: tuple[Step, ...]
+    ) -> tuple[Subgoal, list]:
+        """Beam search over imagined rollouts; the first action of the best. At each depth the proposals of
+        every beam go out together, then the generator's and the critic's calls of all their children
+        (the backend bounds the concurrency); results and their order are those of a sequential search."""
+        beam = [Node(history, None, 0.0)]
+        trace = []
+        generator = self.planner.generator
+        for _ in range(self.planner.depth):
+            growing = [node for node in beam if not node.ended]
+            proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+            pairs = [(node, action) for node, actions in zip(growing, proposals, strict=True) for action in actions]
+            results = await asyncio.gather(
+                *(generator.predict(self, self.query(pddl, seen, node.steps), a) for node, a in pairs)
+            )
+            imagined = iter(results)
+            children: dict[tuple[Step, ...], Node | Subgoal] = {}  # in the order a sequential search meets them
+            for node in beam:
+                if node.ended:
+                    children.setdefault(node.steps, node)
+                for action in () if node.ended else proposals[growing.index(node)]:
+                    children.setdefault((*node.steps, Step(action, next(imagined))), node.first or action)
+            new = [steps for steps, c in children.items() if not isinstance(c, Node)]
+            values = dict(zip(new, await asyncio.gather(*(self.value(pddl, seen, st) for st in new)), strict=True))
+            nodes = [c if isinstance(c, Node) else Node(st, c, values[st]) for st, c in children.items()]
+            if not nodes:
+                break
+            ranked = sorted(nodes, key=lambda n: -n.value)  # stable: earlier proposals win ties
+            trace.append(
+                [{"rollout": [str(s.subgoal) for s in n.steps[len(history) :]], "value": n.value} for n in ranked]
+            )
+            beam = ranked[: self.planner.breadth]
+        best = beam[0].first if beam and beam[0].first else STOP
+        return best, trace
