@@ -111,7 +111,7 @@ def table(c: Comparison) -> Table:
             _pct(p.sr_diff) + (" *" if p.significant else ""),
             _interval(p.sr_ci),
             f"{p.p_value:.3g}",
-            _pct(p.gc_diff) + (" *" if p.gc_significant else ""),
+            _pct(p.gc_diff),
             _interval(p.gc_ci),
             style="bold" if name == "all" else None,
         )
@@ -122,8 +122,8 @@ def notes(c: Comparison) -> list[str]:
     """What the table rests on: the method, the episodes left out, what a mark means."""
     lines = [
         f"{PAIRED_METHOD}; differences in points, A − B",
-        "*: significant at 0.05 (SR: McNemar p < 0.05; GC: the paired interval excludes 0); per task type the "
-        "tests are not corrected for multiplicity",
+        "*: SR differs at 0.05 (McNemar p < 0.05); per task type the tests are not corrected for multiplicity; "
+        "an interval over few trials is unreliable and collapses to a point over one",
     ]
     if c.only_a or c.only_b:
         lines.append(f"--intersect: left out {c.only_a} episodes only A ran and {c.only_b} only B ran")

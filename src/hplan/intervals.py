@@ -187,11 +187,6 @@ class Paired:
         """SR differs at the 0.05 level (exact McNemar)."""
         return self.p_value < 1 - LEVEL
 
-    @property
-    def gc_significant(self) -> bool:
-        """GC differs at the 0.05 level: its paired 95 % interval excludes 0."""
-        return self.gc_ci is not None and (self.gc_ci[0] > 0 or self.gc_ci[1] < 0)
-
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
