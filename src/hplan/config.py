@@ -121,6 +121,7 @@ class Config:
     llm: LLMConfig = field(default_factory=LLMConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     planner: Any = None  # a planner component: `_target_` and its parameters (conf/planner/<name>.yaml)
+    env: Any = None  # the environment component (conf/env/<name>.yaml)
     pool: PoolConfig = field(default_factory=PoolConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     relabel: RelabelConfig = field(default_factory=RelabelConfig)

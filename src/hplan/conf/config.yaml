@@ -3,6 +3,7 @@
 defaults:
   - base_config          # the typed schema (hplan.config.Config)
   - executor: default    # the symbolic executor standing in for HLSM's low-level controller
+  - env: symbolic        # the environment interface's implementation (hplan.env): the symbolic executor
   - llm: offline         # offline in-context backend (no LLM) | gpt-4-turbo | openai_compatible
   - planner: hindsight   # hindsight | no_adapter | no_hindsight | llm_planner | open_loop | oracle
   - _self_

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from hplan.alfred.dataset import Episode
 from hplan.alfred.goals import goal_conditions
@@ -49,9 +51,9 @@ class SymbolicEpisode:
 class SymbolicEnvironment:
     """ALFRED's scenes rebuilt from the trajectories and layouts under `root`, run by the executor."""
 
-    def __init__(self, root: Path, executor: ExecutorConfig):
-        self.root = root
-        self.executor = executor
+    def __init__(self, root: str | Path, executor: ExecutorConfig | Mapping[str, Any]):
+        self.root = Path(root)
+        self.executor = executor if isinstance(executor, ExecutorConfig) else ExecutorConfig(**executor)
 
     def start(self, episode: Episode) -> SymbolicEpisode:
         return SymbolicEpisode(episode, start_episode(episode.trial, self.root, self.executor, episode.id))

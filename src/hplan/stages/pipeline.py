@@ -23,7 +23,8 @@ from omegaconf import DictConfig, OmegaConf
 from hplan.alfred.dataset import Episode, config_episodes
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.artifacts import JsonlLog, header, read_jsonl, run_folder, write_json, write_jsonl
-from hplan.config import ExecutorConfig, build, check_at_most
+from hplan.config import build, check_at_most
+from hplan.env import Environment
 from hplan.errors import Interrupted, UsageError
 from hplan.evidence import evidence
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
@@ -32,13 +33,13 @@ from hplan.planner import hindsight
 from hplan.planner.base import Context, Planner, run_episode
 from hplan.planner.examples import Library, build_library
 from hplan.pool import choose, sample_record
-from hplan.sim.environment import SymbolicEnvironment
 
 Tick = Callable[[dict[str, Any]], None]
 # What the results depend on: an artifact's header hashes exactly these, so where files go, caches, timeouts
 # and concurrency can change between a run and its resumption.
 RESULT_KEYS = (
     "data.split_file",
+    "env._target_",
     "executor",
     "llm.backend",
     "llm.model",
@@ -63,9 +64,9 @@ def episodes(cfg: DictConfig, split: str) -> list[Episode]:
     return config_episodes(cfg.data, split)
 
 
-def environment(cfg: DictConfig) -> SymbolicEnvironment:
-    """The world the stages run episodes in: ALFRED's scenes in the symbolic executor."""
-    return SymbolicEnvironment(Path(cfg.data.root), ExecutorConfig(**cfg.executor))
+def environment(cfg: DictConfig) -> Environment:
+    """The world the stages run episodes in (`env`: by default ALFRED's scenes in the symbolic executor)."""
+    return build(cfg.env, "env")
 
 
 # --- pool -------------------------------------------------------------------------------------------
