@@ -1,17 +1,23 @@
-"""The kNN retriever (on a toy encoder whose geometry is known) and the legal-space mapper (on the real
-packaged encoder)."""
+"""The kNN retriever (on a toy encoder whose geometry is known), exact similarities on the grid, the real
+packaged encoder's vectors (a function of each text alone: not of the batch, the order, what was encoded
+before or the thread count) and the legal-space mapper."""
 
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from hplan import retrieval
 from hplan.alfred.vocab import ACTIONS, OBJECT_TYPES
 from hplan.errors import UsageError
-from hplan.retrieval import LegalSpaceMapper, Retriever, cached_embeddings, load_encoder
+from hplan.retrieval import LegalSpaceMapper, Retriever, cached_embeddings, load_encoder, unit_rows
 
 
 class PointEncoder:
@@ -67,6 +73,14 @@ def test_pool_embeddings_are_cached_until_texts_or_model_change(tmp_path):
     assert other_model.encoded == 5
 
 
+def test_embeddings_cached_by_an_older_encoder_are_not_read_back(tmp_path, monkeypatch):
+    encoder = PointEncoder()
+    Retriever(encoder, POOL, range(5), tmp_path / "pool.npy")
+    monkeypatch.setattr(retrieval, "EMBEDDING_FORMAT", retrieval.EMBEDDING_FORMAT + 1)
+    Retriever(encoder, POOL, range(5), tmp_path / "pool.npy")
+    assert encoder.encoded == 10
+
+
 def test_cached_embeddings_of_queries(tmp_path):
     encoder = PointEncoder()
     vectors = cached_embeddings(encoder, ["1 2", "3 4"], tmp_path / "queries.npy")
@@ -74,6 +88,41 @@ def test_cached_embeddings_of_queries(tmp_path):
     assert encoder.encoded == 2
     np.testing.assert_array_equal(again, vectors)
     assert again.tolist() == [[1, 2], [3, 4]]
+
+
+def test_unit_rows_lie_on_a_grid_where_similarities_are_exact_in_any_order():
+    raw = np.random.default_rng(0).normal(size=(8, 384))
+    rows = unit_rows(raw)
+    assert np.allclose(np.linalg.norm(rows, axis=1), 1.0, atol=1e-4)
+    assert np.array_equal(unit_rows(raw[3:4])[0], rows[3])  # a row does not depend on the others
+    similarities = rows @ rows.T  # BLAS, summing in its own order
+    for i, j in [(0, 1), (2, 5), (6, 7)]:
+        products = rows[i] * rows[j]
+        assert similarities[i, j] == math.fsum(products) == sum(float(p) for p in products[::-1])
+
+
+class TableEncoder:
+    """Looks each text's vector up in a table."""
+
+    name = "table"
+
+    def __init__(self, table: dict[str, np.ndarray]):
+        self.table = table
+
+    def encode(self, texts):
+        return np.array([self.table[t] for t in texts], dtype=np.float32)
+
+
+def test_equal_distances_go_to_the_lower_index_though_float_sums_would_differ(tmp_path):
+    rng = np.random.default_rng(1)
+    query = np.full(384, 384**-0.5, dtype=np.float32)  # one weight on every component
+    for trial in range(20):
+        v = rng.normal(size=384).astype(np.float32)
+        # v and v reversed are at one distance from the query; only the order of the float sums differs
+        table = {"q": query, "v": v / np.linalg.norm(v), "v reversed": (v / np.linalg.norm(v))[::-1].copy()}
+        for pool in (["v", "v reversed"], ["v reversed", "v"]):
+            retriever = Retriever(TableEncoder(table), pool, pool, tmp_path / f"{trial}-{pool[0]}.npy")
+            assert retriever.query(["q"], k=2).tolist() == [[0, 1]], (trial, pool)
 
 
 @pytest.fixture(scope="module")
@@ -113,3 +162,66 @@ def test_mapper_prefers_seen_objects(mapper):
     assert mapper.map_object("table").value == "SideTable"
     assert mapper.map_object("table", seen=["DiningTable", "Fridge", "NotAType"]).value == "DiningTable"
     assert mapper.map_object("apple", seen=["DiningTable"]).value == "Apple"  # an exact name still wins
+
+
+TEXTS = [
+    "put a washed apple in the fridge",
+    "put a rinsed apple in the fridge",  # as many tokens as the one before: they share a batch
+    "turn on a lamp while holding a pencil",
+    "place a cold mug in the coffee maker",
+    "mug",
+    "coffee maker",
+    "a cold apple",
+    "remote control",
+    "pencil",
+]
+
+
+def fresh(encoder):
+    """Another encoder of the same model, with nothing encoded yet."""
+    return load_encoder(cache_dir=Path(encoder.source).parent)
+
+
+def test_a_text_has_one_vector_whatever_the_batch_the_order_or_what_came_before(encoder):
+    import torch
+
+    threads = torch.get_num_threads()
+    together = fresh(encoder).encode(TEXTS)
+    one_by_one = fresh(encoder)
+    alone = np.stack([one_by_one.encode([t])[0] for t in TEXTS])
+    others = fresh(encoder)
+    others.encode(["a knife", "the sink basin", "pick up the remote control from the sofa"])
+    mixed = others.encode(["the toilet", *TEXTS[::-1], "slice a tomato"])[1:-1][::-1]
+    assert together.dtype == np.float32 and together.shape == (len(TEXTS), 384)
+    assert np.array_equal(together, alone) and np.array_equal(together, mixed)
+    assert torch.get_num_threads() == threads  # restored after the encoder's own fixed count
+
+
+def test_each_distinct_text_is_computed_once(encoder, monkeypatch):
+    memo = fresh(encoder)
+    computed: list[str] = []
+    original = memo.model.encode
+    monkeypatch.setattr(memo.model, "encode", lambda texts, **kw: computed.extend(texts) or original(texts, **kw))
+    first = memo.encode(["mug", "a cold apple", "mug"])
+    again = memo.encode(["a cold apple", "mug"])
+    assert sorted(computed) == ["a cold apple", "mug"]
+    assert np.array_equal(again, first[[1, 0]]) and np.array_equal(first[0], first[2])
+
+
+ENCODE_WITH_THREADS = """
+import sys, numpy, torch
+from hplan.retrieval import load_encoder
+torch.set_num_threads(int(sys.argv[2]))
+encoder = load_encoder(cache_dir=sys.argv[1])
+sys.stdout.buffer.write(numpy.stack([encoder.encode([t])[0] for t in sys.argv[3:]]).tobytes())  # as queries come
+"""
+
+
+def test_vectors_do_not_depend_on_the_thread_count(encoder):
+    out = {}
+    for n in (1, 2, 4):
+        env = {**os.environ, "OMP_NUM_THREADS": str(n), "MKL_NUM_THREADS": str(n)}
+        command = [sys.executable, "-c", ENCODE_WITH_THREADS, str(Path(encoder.source).parent), str(n), *TEXTS]
+        done = subprocess.run(command, env=env, capture_output=True, check=True)
+        out[n] = done.stdout
+    assert out[1] == out[2] == out[4] == fresh(encoder).encode(TEXTS).tobytes()
