@@ -493,3 +493,19 @@ def test_adapter_table_first_and_last_step(tmp_path):
     write_run(tmp_path / "none", "llm_planner", "valid_seen", adapter_accuracy=None)
     with pytest.raises(UsageError, match="no run under .* has Adapter accuracies"):
         tables.adapter(tmp_path / "none", splits=["valid_seen"])
+
+
+def test_tables_command_reads_one_eval_folder_per_pool_seed(tmp_path):
+    from typer.testing import CliRunner
+
+    from hplan.cli import app
+
+    for seed in (0, 1):
+        ablation_runs(tmp_path / "eval" / "offline" / f"seed{seed}")
+    common = [f"runs_dir={tmp_path}", "--out", str(tmp_path / "out")]
+    result = CliRunner().invoke(app, ["tables", "--table", "table3", "--seeds", "0,1", *common])
+    assert result.exit_code == 0, result.output
+    assert "2 pool seeds" in (tmp_path / "out" / "table3.md").read_text()
+    for bad in ("0", "0,x"):
+        refused = CliRunner().invoke(app, ["tables", "--table", "table3", "--seeds", bad, *common])
+        assert refused.exit_code == 2 and "--seeds" in refused.stderr and len(refused.stderr.splitlines()) == 1
