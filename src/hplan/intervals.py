@@ -4,9 +4,11 @@ Episodes of one trial share a scene and an expert plan (about 3 annotations per 
 independent: the bootstrap resamples whole trials (a cluster bootstrap). Each of SR, GC, PLWSR and PLWGC is a
 ratio of sums over episodes (hplan.alfred.metrics), so a resample is a vector of trial counts W and a
 metric's value is (W · numerators) / (W · denominators), summed per trial: one matrix product for all
-10,000 resamples. The interval is the percentile interval (2.5th and 97.5th percentiles); it is seeded, so
-metrics.json stays byte-identical across reruns. It collapses to a point when every episode agrees (an SR of
-0 on five episodes is [0, 0]): read it with the episode count beside it.
+10,000 resamples. A task type's figure in a resample is that of its episodes among the trials drawn (domain
+estimation), so one draw serves the whole run and every task type. The interval is the percentile interval
+(2.5th and 97.5th percentiles); it is seeded, so metrics.json stays byte-identical across reruns. It collapses
+to a point when every episode agrees or over a single trial (an SR of 0 on five episodes is [0, 0]), and over
+a few trials it is too narrow: read it with the episode and trial counts beside it.
 
 Paired comparisons (two runs over the same episodes) resample the trials once for both runs, so the
 interval of a difference reflects the pairing; success is tested with the exact McNemar test (a two-sided
