@@ -18,6 +18,7 @@ import random
 import re
 import warnings
 from collections.abc import Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlparse
@@ -35,6 +36,7 @@ _RETRY_STATUS = {408, 409, 429}
 _SECRET_ENV_NAME = re.compile(r"(KEY|TOKEN|SECRET|PASSWORD)$", re.IGNORECASE)
 _SECRET_FIELD = re.compile(r"(?i)(api[_-]?key|authorization)(['\"]?\s*[:=]\s*['\"]?)(bearer\s+)?[^\s'\",}]+")
 _SECRET_TOKEN = re.compile(r"\bsk-[A-Za-z0-9_\-*]{8,}")
+Prices = tuple[float, float]  # USD per million prompt and completion tokens (llm.price_in/out_per_mtok)
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,11 @@ class BudgetExceeded(HplanError):
     """The spend reached max_cost_usd: the run stops; answers so far are in the cache for a rerun."""
 
 
+# Every request any backend is asked while this holds a list is appended to it (`hplan estimate` records the
+# requests of an offline run this way); None, the default, records nothing.
+RECORDING: ContextVar[list[Request] | None] = ContextVar("hplan_recording", default=None)
+
+
 @dataclass
 class UsageTotals:
     """What a backend has spent and saved so far (summed over its lifetime)."""
@@ -123,6 +130,8 @@ class Backend(abc.ABC):
         """The cached answer if there is one, else the backend's own, recorded in the cache. The request is
         claimed in the cache first: while another process or task asks it, this one waits for that answer
         rather than paying for it again."""
+        if (recording := RECORDING.get()) is not None:
+            recording.append(request)
         if self.cache is None or not self.cache.cacheable(request):
             return await self._answer(request)
         while (claim := self.cache.claim(request)) is Claim.BUSY:
@@ -166,8 +175,9 @@ class LiteLLMBackend(Backend):
     """Any litellm model (OpenAI, an OpenAI-compatible server at `api_base`, …).
 
     `model` is the name requests for this backend carry (`Request(backend.model, …)`); each call uses
-    its request's model. Cache hits are served before the budget check, so a rerun past the budget still
-    replays what was recorded.
+    its request's model. A call costs what `price_usd` says: `prices` when given (a model litellm has no
+    price for), else litellm's price table. Cache hits are served before the budget check, so a rerun past
+    the budget still replays what was recorded.
     """
 
     def __init__(
@@ -180,6 +190,7 @@ class LiteLLMBackend(Backend):
         max_cost_usd: float | None = None,
         cache: ResponseCache | None = None,
         backoff_s: float = 1.0,
+        prices: Prices | None = None,
     ):
         if concurrency < 1:
             raise UsageError(f"llm concurrency must be at least 1, got {concurrency}")
@@ -191,6 +202,7 @@ class LiteLLMBackend(Backend):
         self.max_cost_usd = max_cost_usd
         self.cache = cache
         self.backoff_s = backoff_s
+        self.prices = prices
         self.totals = UsageTotals()
         self._limit: tuple[asyncio.AbstractEventLoop, asyncio.Semaphore] | None = None
         self._keyed: set[str] = set()  # models whose key the environment was found to hold
@@ -198,7 +210,7 @@ class LiteLLMBackend(Backend):
     async def _answer(self, request: Request) -> Completion:
         """A litellm call, retried, within the concurrency limit and the budget."""
         async with self._semaphore():
-            self._check_budget()
+            self._check_budget(request.model)
             self._check_key(request.model)
             return await self._call_with_retries(request)
 
@@ -209,8 +221,17 @@ class LiteLLMBackend(Backend):
             self._limit = (loop, asyncio.Semaphore(self.concurrency))
         return self._limit[1]
 
-    def _check_budget(self) -> None:
-        if self.max_cost_usd is not None and self.totals.cost_usd >= self.max_cost_usd:
+    def _check_budget(self, model: str) -> None:
+        """Stop before a call once the budget is spent, and before the first when no price is known for
+        `model`: its calls would count as free and the budget would never stop the run."""
+        if self.max_cost_usd is None:
+            return
+        if price_usd(model, 0, 0, self.prices) is None:
+            raise UsageError(
+                f"llm.max_cost_usd={self.max_cost_usd:g} cannot be kept: litellm has no price for {model}; set "
+                "llm.price_in_per_mtok and llm.price_out_per_mtok (USD per million prompt and completion tokens)"
+            )
+        if self.totals.cost_usd >= self.max_cost_usd:
             raise BudgetExceeded(
                 f"LLM budget of ${self.max_cost_usd:.2f} reached (spent ${self.totals.cost_usd:.4f}); "
                 "raise llm.max_cost_usd or rerun later (answers so far are cached)"
@@ -285,8 +306,12 @@ class LiteLLMBackend(Backend):
             texts=[redact(text) for text in texts],  # an answer that echoes a key is kept without it
             prompt_tokens=response.usage.prompt_tokens,
             completion_tokens=response.usage.completion_tokens,
-            cost_usd=_cost_usd(litellm, response),
+            cost_usd=self._cost_usd(request.model, response.usage.prompt_tokens, response.usage.completion_tokens),
         )
+
+    def _cost_usd(self, model: str, prompt_tokens: int, completion_tokens: int) -> float:
+        """A call's price; 0.0 for a model without one (then no budget is set: `_check_budget` refuses one)."""
+        return price_usd(model, prompt_tokens, completion_tokens, self.prices) or 0.0
 
     def _on_loopback(self) -> bool:
         return urlparse(self.api_base or "").hostname in {"127.0.0.1", "localhost", "::1"}
@@ -323,12 +348,26 @@ def check_model(model: str) -> None:
         ) from None
 
 
-def _cost_usd(litellm: Any, response: Any) -> float:
-    """The response's price from litellm's cost map; 0.0 for a model it has no price for."""
+def price_usd(model: str, prompt_tokens: int, completion_tokens: int, prices: Prices | None = None) -> float | None:
+    """What `model` charges for the tokens: at `prices` when given, else at litellm's price table; None when
+    neither prices it (a local model's, say), never an invented price."""
+    if prices is not None:
+        return (prompt_tokens * prices[0] + completion_tokens * prices[1]) / 1e6
     try:
-        return float(litellm.completion_cost(completion_response=response))
-    except Exception:  # unknown models (e.g. a loopback server's) cost nothing
-        return 0.0
+        prompt, completion = _litellm().cost_per_token(
+            model=model, prompt_tokens=prompt_tokens, completion_tokens=completion_tokens
+        )
+    except Exception:  # noqa: BLE001 - litellm raises several kinds for a model it has no price for
+        return None
+    return prompt + completion
+
+
+def token_counts(model: str, messages: Sequence[tuple[str, str]], reply: str) -> tuple[int, int]:
+    """The tokens of a request's messages and of a reply, counted with `model`'s tokenizer as litellm counts
+    them (litellm's default tokenizer for a model it does not know)."""
+    litellm = _litellm()
+    chat = [{"role": role, "content": content} for role, content in messages]
+    return litellm.token_counter(model=model, messages=chat), litellm.token_counter(model=model, text=reply)
 
 
 def _retryable(error: Exception) -> bool:

@@ -140,6 +140,7 @@ class Models:
             concurrency=c.concurrency,
             max_cost_usd=c.max_cost_usd,
             cache=cache,
+            prices=None if c.price_in_per_mtok is None else (c.price_in_per_mtok, c.price_out_per_mtok),
         )
         return LLM(backend, c.model, describe(c), c.temperature)
 

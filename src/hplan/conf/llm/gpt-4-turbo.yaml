@@ -7,6 +7,8 @@ timeout_s: 60.0
 max_retries: 6
 concurrency: 8
 max_cost_usd: 50.0          # the run stops cleanly once this much is spent; a rerun resumes from the cache
+price_in_per_mtok: null     # null: litellm's price table; USD per million tokens to price it yourself
+price_out_per_mtok: null
 cache_path: data/cache/llm/gpt-4-turbo.sqlite
 cache_sampled: false        # temperature > 0 answers are not replayed unless true
 temperature: 0.0

@@ -8,6 +8,8 @@ timeout_s: 30.0
 max_retries: 0
 concurrency: 1
 max_cost_usd: null
+price_in_per_mtok: null
+price_out_per_mtok: null
 cache_path: data/cache/llm/offline.sqlite
 cache_sampled: false
 temperature: 0.0

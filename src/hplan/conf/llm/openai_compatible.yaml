@@ -7,7 +7,9 @@ api_base: http://127.0.0.1:8000/v1
 timeout_s: 120.0
 max_retries: 6
 concurrency: 8
-max_cost_usd: null          # litellm has no price for a custom model: cost counts as 0.0
+max_cost_usd: null          # needs the prices below (litellm has none for a custom model)
+price_in_per_mtok: null     # USD per million prompt tokens (e.g. 0.2); with both set, a budget works
+price_out_per_mtok: null    # USD per million completion tokens
 cache_path: data/cache/llm/openai_compatible.sqlite
 cache_sampled: false
 temperature: 0.0
