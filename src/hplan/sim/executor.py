@@ -89,6 +89,7 @@ class Executor:
         self.last_used: dict[str, str] = {}  # object type -> the instance of it the agent last acted on
         self.just_opened: str | None = None  # the receptacle the last sub-goal opened
         self.visited: set[tuple[float, float]] = set()
+        self.viewpoints = self._viewpoints()
         self._reveal()
 
     # --- what the planner may know ---------------------------------------------------------------
@@ -227,15 +228,17 @@ class Executor:
             return not o.openable or o.is_open
         return True
 
-    def _viewpoints(self) -> list[tuple[float, float]]:
+    def _viewpoints(self) -> tuple[tuple[float, float], ...]:
+        """Where to look around from: the receptacles' interaction poses, then the fixed objects (which never
+        move, so they are listed once)."""
         objs = self.world.objects.values()
         points = [(o.stand_x, o.stand_z) for o in objs if o.receptacle and not o.pickupable]
         points += [(o.stand_x, o.stand_z) for o in objs if not o.pickupable]
-        return [p for p in dict.fromkeys((round(x, 2), round(z, 2)) for x, z in points) if p not in self.visited]
+        return tuple(dict.fromkeys((round(x, 2), round(z, 2)) for x, z in points))
 
     def _explore_once(self) -> bool:
         """Walk to the nearest unvisited viewpoint and look around; False when none is left."""
-        points = self._viewpoints()
+        points = [p for p in self.viewpoints if p not in self.visited]
         if not points:
             return False
         w = self.world

@@ -7,7 +7,6 @@ so an apple in a bowl on a counter is on the counter too.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -28,29 +27,31 @@ from hplan.alfred.vocab import (
 # Where an object can lie in or on a fixed receptacle of each type, from the receptacle's position (its
 # objectId): (greatest horizontal distance, lowest and highest height above it), metres. Measured on the
 # expert's first pickups of all splits, each pose against the nearest instance of its recorded source type:
-# each bound holds 95 % of them (types with under 20 pickups use DEFAULT_REACH). A pose within no reach
-# lies on nothing ALFRED counts as a receptacle (the floor, a sink's rim, a stand).
+# each bound holds 95 % of them, widened by a tenth horizontally and 5 cm up and down (types with under 20
+# pickups use DEFAULT_REACH). Placing every picked object by this rule alone agrees with its recorded source
+# for 83 % of them (68 % for the nearest compatible surface at any distance); a pose within no reach lies
+# on nothing ALFRED counts as a receptacle (the floor, a sink's rim, a stand).
 REACH: dict[str, tuple[float, float, float]] = {
-    "ArmChair": (0.43, 0.29, 0.68),
-    "BathtubBasin": (1.01, -0.44, 0.78),
-    "Bed": (0.95, 0.43, 0.80),
-    "Cabinet": (0.54, -0.50, -0.17),
-    "CoffeeMachine": (0.25, 0.04, 0.08),
-    "CoffeeTable": (0.52, 0.28, 0.61),
-    "CounterTop": (2.03, -0.04, 0.20),
-    "Desk": (0.91, 0.00, 0.98),
-    "DiningTable": (0.75, -0.02, 1.03),
-    "Drawer": (0.37, -0.08, -0.01),
-    "Dresser": (0.72, 0.27, 1.23),
-    "Fridge": (0.32, 0.35, 1.52),
-    "GarbageCan": (0.13, 0.03, 0.24),
-    "Microwave": (0.21, 0.10, 0.17),
-    "Shelf": (0.72, -0.11, 0.15),
-    "SideTable": (0.45, -0.03, 0.88),
-    "SinkBasin": (0.45, -0.20, 0.06),
-    "Sofa": (0.89, 0.33, 0.75),
-    "StoveBurner": (0.46, 0.00, 0.03),
-    "Toilet": (0.49, 0.95, 1.06),
+    "ArmChair": (0.47, 0.24, 0.73),
+    "BathtubBasin": (1.11, -0.49, 0.83),
+    "Bed": (1.05, 0.38, 0.85),
+    "Cabinet": (0.59, -0.55, -0.12),
+    "CoffeeMachine": (0.28, -0.01, 0.13),
+    "CoffeeTable": (0.58, 0.23, 0.66),
+    "CounterTop": (2.24, -0.09, 0.25),
+    "Desk": (1.00, -0.05, 1.03),
+    "DiningTable": (0.82, -0.07, 1.08),
+    "Drawer": (0.40, -0.13, 0.04),
+    "Dresser": (0.80, 0.22, 1.28),
+    "Fridge": (0.35, 0.30, 1.57),
+    "GarbageCan": (0.15, -0.02, 0.29),
+    "Microwave": (0.23, 0.05, 0.22),
+    "Shelf": (0.79, -0.16, 0.20),
+    "SideTable": (0.49, -0.08, 0.93),
+    "SinkBasin": (0.49, -0.25, 0.11),
+    "Sofa": (0.98, 0.28, 0.80),
+    "StoveBurner": (0.50, -0.05, 0.08),
+    "Toilet": (0.54, 0.90, 1.11),
 }
 DEFAULT_REACH = (0.5, -0.25, 1.25)
 # A pose this close horizontally to a movable receptacle's pose and above it is inside it (pre-stacked).
@@ -103,7 +104,7 @@ class World:
         """An independent copy (objects are flat records, so a shallow copy of each suffices)."""
         return replace(
             self,
-            objects={oid: copy.copy(o) for oid, o in self.objects.items()},
+            objects={oid: Obj(**vars(o)) for oid, o in self.objects.items()},
             cleaned=set(self.cleaned),
             heated=set(self.heated),
             cooled=set(self.cooled),
@@ -319,7 +320,7 @@ def _inside_movable(o: Obj, movables: list[Obj]) -> Obj | None:
 
 def _default_parent(o: Obj, fixed: list[Obj]) -> Obj | None:
     """The compatible receptacle whose reach holds the pose, the nearest (horizontally) if several do."""
-    within = [r for r in fixed if accepts(r.type, o.type) and _within_reach(o, r)]
+    within = [r for r in fixed if _within_reach(o, r) and accepts(r.type, o.type)]
     return min(within, key=lambda r: (math.hypot(r.x - o.x, r.z - o.z), r.id), default=None)
 
 

@@ -21,6 +21,7 @@ from hplan.alfred.goals import goal_conditions
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.alfred.rollout import STOP, Subgoal
 from hplan.artifacts import header, run_folder, write_json, write_jsonl
+from hplan.config import ExecutorConfig
 from hplan.errors import UsageError
 from hplan.sim.executor import start_episode
 
@@ -78,9 +79,10 @@ def run_replay(
     if plan not in PLANS:
         raise UsageError(f"unknown plan {plan!r}: choose one of {', '.join(PLANS)}")
     root = Path(cfg.data.root)
+    settings = ExecutorConfig(**cfg.executor)  # read once: a DictConfig is slow to read per episode
     records = []
     for episode in episodes:
-        records.append(replay_episode(episode, root, cfg.executor, plan))
+        records.append(replay_episode(episode, root, settings, plan))
         on_episode(records[-1])
     metrics = {
         "stage": "replay",
