@@ -10,8 +10,8 @@ from pathlib import Path
 
 from hplan.alfred.pddl import PddlArgs
 from hplan.config import ExecutorConfig, compose
-from hplan.llm.offline import OfflineBackend
-from hplan.llm.prompt import Prompt, Sample, parse_pddl
+from hplan.planner.offline import OfflineBackend
+from hplan.planner.prompt import Prompt, Sample, parse_pddl
 from hplan.pool import as_sample, choose, sample_record
 from hplan.retrieval import Retriever, load_encoder
 from hplan.sim.executor import start_episode

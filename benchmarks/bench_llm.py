@@ -45,8 +45,8 @@ from pathlib import Path
 from hplan.config import compose
 from hplan.llm.backends import Request
 from hplan.llm.cache import ResponseCache
-from hplan.llm.offline import OfflineBackend
-from hplan.llm.prompt import Prompt, Sample
+from hplan.planner.offline import OfflineBackend
+from hplan.planner.prompt import Prompt, Sample
 from hplan.planner.examples import gt_critic_samples
 from hplan.pool import as_sample, choose, sample_record
 from hplan.retrieval import Retriever, load_encoder

@@ -12,10 +12,10 @@ from hplan.alfred.pddl import PddlArgs
 from hplan.config import compose
 from hplan.llm.backends import LiteLLMBackend, Request
 from hplan.llm.cache import ResponseCache
-from hplan.llm.offline import OfflineBackend
-from hplan.llm.prompt import Prompt, Sample, Step, parse_action, parse_pddl, parse_value
 from hplan.llm.server import LoopbackServer
 from hplan.planner.examples import gt_critic_samples
+from hplan.planner.offline import OfflineBackend
+from hplan.planner.prompt import Prompt, Sample, Step, parse_action, parse_pddl, parse_value
 from hplan.pool import as_sample
 from hplan.retrieval import load_encoder
 from hplan.sim.executor import start_episode

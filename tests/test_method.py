@@ -14,8 +14,11 @@ from conftest import records
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import Subgoal
 from hplan.config import compose
-from hplan.llm.offline import InContextLearner, OfflineBackend
-from hplan.llm.prompt import (
+from hplan.llm.server import LoopbackServer
+from hplan.planner.base import legal
+from hplan.planner.examples import gt_critic_samples
+from hplan.planner.offline import InContextLearner, OfflineBackend
+from hplan.planner.prompt import (
     Prompt,
     Sample,
     Step,
@@ -24,9 +27,6 @@ from hplan.llm.prompt import (
     parse_messages,
     parse_value,
 )
-from hplan.llm.server import LoopbackServer
-from hplan.planner.base import legal
-from hplan.planner.examples import gt_critic_samples
 from hplan.pool import as_sample
 from hplan.retrieval import LegalSpaceMapper, load_encoder
 from hplan.stages import pipeline

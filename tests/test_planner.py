@@ -112,8 +112,8 @@ def test_concurrent_beam_levels_give_the_records_of_a_sequential_search(base, tm
     """The offline answers served over HTTP with latency: one call at a time (a sequential search) and
     many at once give the same records, and both the offline run's plans."""
     from hplan.llm.cache import ResponseCache
-    from hplan.llm.offline import VERSION
     from hplan.llm.server import Faults, LoopbackServer
+    from hplan.planner.offline import VERSION
 
     common = [*base, "eval.limit=3", f"llm.cache_path={tmp_path / 'offline.sqlite'}"]
     offline = compose([*common, "planner.name=offline-answers"])

@@ -17,9 +17,9 @@ import pytest
 from hplan.alfred.dataset import Episode, load_episodes
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import Subgoal
-from hplan.llm.prompt import HINDSIGHT_ROLES, PLANNER_ROLES, Prompt, Sample, Step
 from hplan.planner.beam import state_text
 from hplan.planner.examples import gt_critic_samples
+from hplan.planner.prompt import HINDSIGHT_ROLES, PLANNER_ROLES, Prompt, Sample, Step
 
 GOLDEN = Path(__file__).parent / "golden" / "prompts"
 TASK_TYPE = "pick_cool_then_place_in_recep"

@@ -112,7 +112,7 @@ def recorded(work, tmp_path_factory):
 
 
 def _remote(common: list[str], base_url: str, runs: Path, *extra: str) -> list[str]:
-    from hplan.llm.offline import VERSION
+    from hplan.planner.offline import VERSION
 
     return [*common, "llm=openai_compatible", f"llm.model=openai/offline-v{VERSION}", f"llm.api_base={base_url}",
             "llm.cache_path=null", f"runs_dir={runs}", f"eval.dir={runs}/eval", *extra]  # fmt: skip

@@ -252,9 +252,9 @@ def _counting_bar(bar: Progress, description: str, total: int, label: str = "SR"
 
 
 def _describe(cfg: Any) -> str:
-    from hplan.llm.client import describe
+    from hplan.models import Models
 
-    return f"planner {cfg.planner.name}, {describe(cfg.llm)}, symbolic executor"
+    return f"planner {cfg.planner.name}, {Models(cfg).llm.description}, symbolic executor"
 
 
 @app.command(**OVERRIDES)

@@ -64,7 +64,7 @@ class ExecutorConfig:
 @dataclass
 class LLMConfig:
     name: str = "offline"  # names the runs made with it (runs/eval/<name>/...)
-    backend: str = "offline"  # offline | litellm
+    backend: Any = None  # the backend component (`_target_`: a backend class's from_config, `_partial_: true`)
     model: str = "offline"
     api_base: str | None = None
     timeout_s: float = 60.0
@@ -266,11 +266,6 @@ RANGES: dict[str, Range] = {
     "eval.num_shards": AT_LEAST_ONE,
 }
 
-CHOICES: dict[str, tuple[str, ...]] = {
-    "llm.backend": ("offline", "litellm"),
-}
-
-
 def numeric_fields(schema: type = Config, prefix: str = "") -> dict[str, tuple[type, bool]]:
     """Every int or float field of the schema by dotted key: (int or float, whether it may be null)."""
     out: dict[str, tuple[type, bool]] = {}
@@ -288,24 +283,21 @@ def numeric_fields(schema: type = Config, prefix: str = "") -> dict[str, tuple[t
 
 
 def validate(cfg: DictConfig) -> None:
-    """What the types alone cannot express: every numeric field within its range, the named choices, a shard
-    within the shards, and a planner its class accepts. One UsageError (exit 2) names the first field that
+    """What the types alone cannot express: every numeric field within its range, a shard within the
+    shards, and a planner and an environment their classes accept. One UsageError (exit 2) names the first field that
     is out, with its range."""
     for key, (kind, nullable) in numeric_fields().items():
         value = OmegaConf.select(cfg, key)
         if not (nullable if value is None else RANGES[key].holds(value)):
             what = "an integer" if kind is int else "a finite number"
             _refuse(key, value, f"must be {what} {RANGES[key]}{' or null' if nullable else ''}")
-    for key, choices in CHOICES.items():
-        value = OmegaConf.select(cfg, key)
-        if value not in choices:
-            _refuse(key, value, f"must be one of {', '.join(choices)}")
     if (cfg.llm.price_in_per_mtok is None) != (cfg.llm.price_out_per_mtok is None):
         unset = "in" if cfg.llm.price_in_per_mtok is None else "out"
         _refuse(f"llm.price_{unset}_per_mtok", "null", "must be set with the other price (USD per million tokens)")
     if cfg.eval.shard >= cfg.eval.num_shards:
         _refuse("eval.shard", cfg.eval.shard, f"must be an integer >= 0 and < eval.num_shards ({cfg.eval.num_shards})")
     build(cfg.planner, "planner")  # its parameters are checked by the planner itself
+    build(cfg.env, "env")
 
 
 def check_field(key: str, value: object, kind: type, allowed: Range) -> None:

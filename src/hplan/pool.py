@@ -16,7 +16,7 @@ from hplan.alfred.rollout import Subgoal
 from hplan.alfred.vocab import TASK_TYPES
 from hplan.config import check_at_most
 from hplan.env import Environment, run_subgoals
-from hplan.llm.prompt import Sample, Step
+from hplan.planner.prompt import Sample, Step
 
 
 def choose(episodes: list[Episode], per_type: int, seed: int) -> list[Episode]:

@@ -17,10 +17,10 @@ import os
 import random
 import re
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextvars import ContextVar
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 from urllib.parse import urlparse
 
 from hplan.errors import HplanError, UsageError
@@ -125,6 +125,13 @@ class Backend(abc.ABC):
 
     cache: ResponseCache | None = None
     totals: UsageTotals
+    label: ClassVar[str]  # what the metrics and tables call this kind of backend
+    model: str  # the model name its requests carry and the cache records
+
+    @property
+    def description(self) -> str:
+        """What made the answers, as every table and summary says it."""
+        return f"{self.model} through {self.label}"
 
     async def acomplete(self, request: Request) -> Completion:
         """The cached answer if there is one, else the backend's own, recorded in the cache. The request is
@@ -213,6 +220,25 @@ class LiteLLMBackend(Backend):
             self._check_budget(request.model)
             self._check_key(request.model)
             return await self._call_with_retries(request)
+
+    label = "litellm"
+
+    @classmethod
+    def from_config(cls, llm: Any, cache: ResponseCache | None, encoder: Callable[[], Any]) -> LiteLLMBackend:
+        """The backend an `llm` config describes (conf/llm/*.yaml name this as `backend._target_`); a model
+        without api_base must be one litellm knows."""
+        if not llm.api_base:
+            check_model(llm.model)
+        return cls(
+            llm.model,
+            api_base=llm.api_base,
+            timeout_s=llm.timeout_s,
+            max_retries=llm.max_retries,
+            concurrency=llm.concurrency,
+            max_cost_usd=llm.max_cost_usd,
+            cache=cache,
+            prices=None if llm.price_in_per_mtok is None else (llm.price_in_per_mtok, llm.price_out_per_mtok),
+        )
 
     def _semaphore(self) -> asyncio.Semaphore:
         """The concurrency limit of the running event loop (an asyncio semaphore is bound to one loop)."""

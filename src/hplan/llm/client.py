@@ -1,8 +1,8 @@
-"""The planner's one door to language models: a `Prompt` in, texts out, every call counted by role.
+"""The planner's one door to language models: a prompt in, its reply out, every call counted by role.
 
-`make_llm(cfg)` builds the backend the `llm` config group names: the offline in-context backend (the
-default, no LLM) or litellm (any model string, `api_base` for a local server), both behind the response
-cache, so that a rerun never pays twice and an offline run can be served to litellm over HTTP.
+The LLM layer knows prompts only as rendered chat messages (`ChatPrompt`), not what they are about: the
+planner's prompts and the benchmark's words live on the planner's side (`hplan.planner.prompt`). `Calls`
+parses each reply and keeps the unparsable ones; `Meter` counts an episode's calls, tokens and cost.
 """
 
 from __future__ import annotations
@@ -11,26 +11,11 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
-from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
-from hplan.llm.backends import Backend, LiteLLMBackend, Request, UsageTotals, check_model
-from hplan.llm.cache import ResponseCache
-from hplan.llm.prompt import ParseError, Prompt
-from hplan.retrieval import Encoder, LegalSpaceMapper, load_encoder
+from hplan.llm.backends import Backend, Request
 
 T = TypeVar("T")
-MAX_TOKENS = {
-    "adapter": 96,
-    "actor": 24,
-    "critic": 160,
-    "think": 160,
-    "completion": 256,
-    "critic_relabel": 160,
-    "plan": 256,
-    "generator": 24,
-}
 
 
 @dataclass
@@ -53,6 +38,22 @@ class Meter:
         }
 
 
+class ParseError(ValueError):
+    """A reply in no format its role accepts; the caller counts it and keeps the raw text."""
+
+
+class ChatPrompt(Protocol):
+    """What the LLM layer needs of a prompt: its role (for counting), its rendered chat messages and the
+    reply's token budget. The planner's prompts (`hplan.planner.prompt.Prompt`) are such prompts."""
+
+    role: str
+
+    def messages(self) -> tuple[tuple[str, str], ...]: ...
+
+    @property
+    def max_tokens(self) -> int: ...
+
+
 class Calls:
     """The parsed LLM calls of one episode (or one relabeling): each reply goes through its parser, and a
     reply no parser accepts is kept (role, raw text, error) in the order the calls were made, whatever
@@ -63,7 +64,7 @@ class Calls:
         self.meter = Meter()
         self._failures: list[dict[str, str] | None] = []
 
-    async def ask(self, prompt: Prompt, parse: Callable[[str], T], fallback: T) -> T:
+    async def ask(self, prompt: ChatPrompt, parse: Callable[[str], T], fallback: T) -> T:
         slot = len(self._failures)
         self._failures.append(None)  # the call's place, taken before it awaits
         text = await self.llm.ask(prompt, self.meter)
@@ -85,13 +86,13 @@ class LLM:
         self.description = description
         self.temperature = temperature
 
-    async def ask(self, prompt: Prompt, meter: Meter) -> str:
+    async def ask(self, prompt: ChatPrompt, meter: Meter) -> str:
         """The reply to one rendered prompt (one sample: an Actor asked for n actions lists them in it)."""
         request = Request(
             self.model,
             prompt.messages(),
             temperature=self.temperature,
-            max_tokens=MAX_TOKENS[prompt.role] * prompt.n,
+            max_tokens=prompt.max_tokens,
         )
         completion = await self.backend.acomplete(request)
         meter.calls[prompt.role] += 1
@@ -99,57 +100,3 @@ class LLM:
         meter.completion_tokens += completion.completion_tokens
         meter.costs.append(completion.cost_usd)
         return completion.texts[0]
-
-
-def describe(llm_cfg: Any) -> str:
-    """What made the answers, as every table and summary says it: the offline backend is never an LLM."""
-    if llm_cfg.backend == "offline":
-        from hplan.llm.offline import DESCRIPTION
-
-        return DESCRIPTION
-    return f"{llm_cfg.model} through litellm"
-
-
-class Models:
-    """The encoder, the LLM and the legal-space mapper of a run, each built on first use (a replay or an
-    oracle run never loads torch or litellm)."""
-
-    def __init__(self, cfg: Any):
-        self.cfg = cfg
-
-    @cached_property
-    def encoder(self) -> Encoder:
-        return load_encoder(self.cfg.encoder.model, self.cfg.encoder.cache_dir)
-
-    @cached_property
-    def llm(self) -> LLM:
-        c = self.cfg.llm
-        cache = ResponseCache(Path(c.cache_path), c.cache_sampled) if c.cache_path else None
-        if c.backend == "offline":
-            from hplan.llm.offline import VERSION, OfflineBackend
-
-            model = f"{c.model}-v{VERSION}"  # a new learner never replays an old one's cached answers
-            return LLM(OfflineBackend(self.encoder, cache), model, describe(c), c.temperature)
-        if not c.api_base:
-            check_model(c.model)
-        backend = LiteLLMBackend(
-            c.model,
-            api_base=c.api_base,
-            timeout_s=c.timeout_s,
-            max_retries=c.max_retries,
-            concurrency=c.concurrency,
-            max_cost_usd=c.max_cost_usd,
-            cache=cache,
-            prices=None if c.price_in_per_mtok is None else (c.price_in_per_mtok, c.price_out_per_mtok),
-        )
-        return LLM(backend, c.model, describe(c), c.temperature)
-
-    def totals(self) -> UsageTotals | None:
-        """What the LLM backend used, or None when the run never built one (oracle, replay)."""
-        return self.llm.backend.totals if "llm" in vars(self) else None
-
-    @cached_property
-    def mapper(self) -> LegalSpaceMapper:
-        from hplan.alfred.vocab import ACTIONS, OBJECT_TYPES
-
-        return LegalSpaceMapper(self.encoder, ACTIONS, sorted(OBJECT_TYPES))

@@ -17,8 +17,8 @@ from hplan.alfred.rollout import STOP, Subgoal
 from hplan.alfred.vocab import ACTIONS, OBJECT_TYPES
 from hplan.env import Environment, EpisodeEnv
 from hplan.llm.client import LLM, Calls, Meter
-from hplan.llm.prompt import Step
 from hplan.planner.examples import Library
+from hplan.planner.prompt import Step
 from hplan.retrieval import LegalSpaceMapper
 
 

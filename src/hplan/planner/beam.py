@@ -19,8 +19,8 @@ from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import STOP, Subgoal, belief
 from hplan.config import AT_LEAST_ONE, check_field
 from hplan.llm.client import Calls
-from hplan.llm.prompt import Prompt, Sample, Step, parse_actions, parse_feedback, parse_pddl, parse_value
 from hplan.planner.base import Context, Planner, Rollout, legal
+from hplan.planner.prompt import Prompt, Sample, Step, parse_actions, parse_feedback, parse_pddl, parse_value
 
 
 def state_text(steps: tuple[Step, ...]) -> str:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from hplan.llm.prompt import Sample, critic_text
+from hplan.planner.prompt import Sample, critic_text
 from hplan.pool import as_sample
 from hplan.retrieval import Encoder, Retriever
 

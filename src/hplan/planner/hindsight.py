@@ -24,8 +24,8 @@ from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import STOP, Subgoal
 from hplan.env import Environment, run_subgoals
 from hplan.llm.client import LLM, Calls
-from hplan.llm.prompt import Prompt, Sample, Step, parse_actions, parse_critic, parse_think
 from hplan.planner.base import legal
+from hplan.planner.prompt import Prompt, Sample, Step, parse_actions, parse_critic, parse_think
 from hplan.retrieval import LegalSpaceMapper
 
 

@@ -10,8 +10,8 @@ from hplan.alfred.dataset import Episode
 from hplan.alfred.rollout import STOP, Subgoal
 from hplan.config import AT_LEAST_ONE, check_field
 from hplan.llm.client import Calls
-from hplan.llm.prompt import Prompt, Sample, parse_actions
 from hplan.planner.base import Context, Planner, Rollout, legal
+from hplan.planner.prompt import Prompt, Sample, parse_actions
 
 
 @dataclass(frozen=True)

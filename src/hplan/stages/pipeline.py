@@ -28,7 +28,8 @@ from hplan.env import Environment
 from hplan.errors import Interrupted, UsageError
 from hplan.evidence import evidence
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
-from hplan.llm.client import Models, describe
+from hplan.llm.client import LLM
+from hplan.models import Models
 from hplan.planner import hindsight
 from hplan.planner.base import Context, Planner, run_episode
 from hplan.planner.examples import Library, build_library
@@ -252,7 +253,7 @@ def evaluate(cfg: DictConfig, split: str, tick: Tick = lambda r: None, retry_err
     run_all(cfg, [e for e in eps if e.id not in done], log, planner, ctx, tick)
     order = {e.id: i for i, e in enumerate(eps)}
     records = sorted((r for i, r in latest(log.records).items() if i in order), key=lambda r: order[r["episode_id"]])
-    metrics = eval_metrics(cfg, split, records, head)
+    metrics = eval_metrics(cfg, split, records, head, models.llm)
     totals = models.totals()
     # what the LLM layer absorbed in this run (always 0 with the offline backend)
     metrics["llm_faults"] = {
@@ -300,7 +301,7 @@ def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
     out = eval_dir(OmegaConf.merge(cfg, {"eval": {"num_shards": 1, "shard": 0}}), split)
     with run_folder(out, cfg, overwrite=True) as tmp:
         write_jsonl(tmp / "episodes.jsonl", [head, *records])
-        metrics = eval_metrics(cfg, split, records, head)
+        metrics = eval_metrics(cfg, split, records, head, Models(cfg).llm)
         metrics["llm_faults"] = {k: sum(f.get(k, 0) for f in faults) for k in ("retries", "failed_calls")}
         write_json(tmp / "metrics.json", metrics)
         write_json(
@@ -323,7 +324,7 @@ def manifest(models: Models, started: float) -> dict[str, Any]:
     }
 
 
-def eval_metrics(cfg: DictConfig, split: str, records: list[dict], head: dict) -> dict[str, Any]:
+def eval_metrics(cfg: DictConfig, split: str, records: list[dict], head: dict, llm: LLM) -> dict[str, Any]:
     beyond = evidence(records, episodes(cfg, split))  # intervals, split size, failure categories: hplan.evidence
     errored = [r["episode_id"] for r in records if r.get("errored")]
     records = [r for r in records if not r.get("errored")]
@@ -340,13 +341,12 @@ def eval_metrics(cfg: DictConfig, split: str, records: list[dict], head: dict) -
     lengths: dict[str, list[int]] = {}
     for r in records:
         lengths.setdefault(r["task_type"], []).append(sum(1 for g in r["executed"] if not g.startswith("Stop")))
-    llm = cfg.llm
     return {
         "stage": "eval",
         "split": split,
         "planner": cfg.planner.name,
         "episodes": len(records),
-        "llm": {"backend": llm.backend, "model": llm.model, "description": describe(llm)},
+        "llm": {"backend": llm.backend.label, "model": cfg.llm.model, "description": llm.description},
         "executor": dict(cfg.executor),
         **summarize(scores),
         **beyond,

@@ -1,6 +1,8 @@
 # The paper's planner LLM through OpenAI; the key comes from $OPENAI_API_KEY only.
 name: gpt-4-turbo
-backend: litellm
+backend:                    # the backend component: a class's from_config, built with this config
+  _target_: hplan.llm.backends.LiteLLMBackend.from_config
+  _partial_: true
 model: gpt-4-turbo
 api_base: null
 timeout_s: 60.0

@@ -1,6 +1,8 @@
 # The default: the offline in-context backend (no LLM). Deterministic, no key, no network; every answer is
 # recorded in the cache, so `hplan llm serve --cache <it>` can replay it to litellm over HTTP.
-backend: offline
+backend:                    # the backend component: a class's from_config, built with this config
+  _target_: hplan.planner.offline.OfflineBackend.from_config
+  _partial_: true
 name: offline
 model: offline
 api_base: null

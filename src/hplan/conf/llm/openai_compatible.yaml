@@ -1,6 +1,8 @@
 # Any OpenAI-compatible endpoint (vLLM, llama.cpp server, a gateway); set model and api_base to yours.
 name: openai_compatible
-backend: litellm
+backend:                    # the backend component: a class's from_config, built with this config
+  _target_: hplan.llm.backends.LiteLLMBackend.from_config
+  _partial_: true
 # A key, if the endpoint wants one, comes from $OPENAI_API_KEY only.
 model: openai/my-model
 api_base: http://127.0.0.1:8000/v1

@@ -29,6 +29,7 @@ from importlib.resources import files
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.rollout import NIL, Subgoal
 from hplan.alfred.vocab import ACTIONS
+from hplan.llm.client import ParseError
 
 PLANNER_ROLES = ("adapter", "actor", "critic", "plan", "generator")
 HINDSIGHT_ROLES = ("think", "completion", "critic_relabel")
@@ -42,6 +43,17 @@ CUE = {
     "think": "Think:",
     "completion": "Based on the Think and groundtruth rollout, the new actions append to the incomplete rollout are:",
     "critic_relabel": "Critic:",
+}
+# the reply's token budget per role (an Actor asked for n actions gets n times its own)
+MAX_TOKENS = {
+    "adapter": 96,
+    "actor": 24,
+    "critic": 160,
+    "think": 160,
+    "completion": 256,
+    "critic_relabel": 160,
+    "plan": 256,
+    "generator": 24,
 }
 CRITIC_CLOSE = "Based on the **actions** and **Your knowledge about this task** , write a Critic."
 CRITIC_CLOSE_NO_KNOWLEDGE = "Based on the **actions** , write a Critic."
@@ -96,6 +108,10 @@ class Prompt:
     instructions: bool = False  # whether they carry the step-by-step instructions (LLM-Planner "low inst.")
     n: int = 1  # how many distinct actions an Actor is asked for
     tags: tuple[str, ...] = field(default=(), compare=False)  # what the examples are (e.g. "gt", "hindsight")
+
+    @property
+    def max_tokens(self) -> int:
+        return MAX_TOKENS[self.role] * self.n
 
     def messages(self) -> tuple[tuple[str, str], ...]:
         """(role, content) chat messages: the static role text first, then examples and the query."""
@@ -294,10 +310,6 @@ def _relabel_query(role: str, lines: list[str]) -> Sample:
 
 
 # --- parsers of the replies ------------------------------------------------------------------------
-
-
-class ParseError(ValueError):
-    """A reply in no format the role accepts; the caller counts it and keeps the raw text."""
 
 
 _ACT = re.compile(r"(?:Act:\s*)?([A-Za-z]+)\s*:\s*([A-Za-z]+)")

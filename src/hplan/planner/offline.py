@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import re
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ from hplan.alfred.vocab import MOVABLE_RECEPTACLES, OBJECT_TYPES, PICKUPABLE, RE
 from hplan.errors import UsageError
 from hplan.llm.backends import Backend, Completion, Request, UsageTotals
 from hplan.llm.cache import ResponseCache
-from hplan.llm.prompt import (
+from hplan.planner.prompt import (
     ParseError,
     Prompt,
     PromptFormatError,
@@ -179,12 +180,23 @@ def _ngrams(text: str, longest: int = 3) -> list[tuple[int, int, str]]:
 class OfflineBackend(Backend):
     """The learner behind the backend interface: answers a request from its rendered messages alone."""
 
-    description = DESCRIPTION
+    label = "offline"
 
-    def __init__(self, encoder: Encoder, cache: ResponseCache | None = None):
+    def __init__(self, encoder: Encoder, cache: ResponseCache | None = None, model: str = f"offline-v{VERSION}"):
         self.learner = InContextLearner(encoder)
         self.cache = cache
+        self.model = model
         self.totals = UsageTotals()
+
+    @classmethod
+    def from_config(cls, llm: Any, cache: ResponseCache | None, encoder: Callable[[], Encoder]) -> OfflineBackend:
+        """The backend of conf/llm/offline.yaml; its model name carries the learner's version, so that a new
+        learner never replays an old one's cached answers."""
+        return cls(encoder(), cache, f"{llm.model}-v{VERSION}")
+
+    @property
+    def description(self) -> str:
+        return DESCRIPTION
 
     async def _answer(self, request: Request) -> Completion:
         try:
