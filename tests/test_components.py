@@ -10,6 +10,8 @@ import pytest
 from conftest import records
 
 from hplan.config import CONF_DIR, build, compose
+from hplan.llm.backends import Backend
+from hplan.models import backend_class
 from hplan.planner.base import Planner
 from hplan.stages import pipeline
 
@@ -27,6 +29,7 @@ def test_every_planner_and_llm_config_composes_and_builds(planner, llm):
     built = build(cfg.planner, "planner")
     assert isinstance(built, Planner) and built.name == cfg.planner.name
     assert build(cfg.env, "env") is not None
+    assert issubclass(backend_class(cfg.llm), Backend)
 
 
 def test_a_new_planner_is_one_class_and_one_yaml(alfred_root, cache_dir, tmp_path, monkeypatch):
