@@ -12,9 +12,10 @@ ABLATIONS := hindsight no_adapter no_hindsight
 BASELINES := hindsight llm_planner open_loop oracle
 SEEDS  ?=
 LIMIT  ?=
+TABLE  ?= table3
 comma  := ,
 
-.PHONY: setup replay stats test quick bench lint pool collect relabel reproduce smoke table2 table3 table4 table5 robustness evals-of
+.PHONY: setup replay stats test quick bench lint pool collect relabel reproduce smoke table2 table3 table4 table5 robustness evals-of estimate
 
 $(BIN)/hplan: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -79,6 +80,9 @@ table5: relabel  ## SR per task type on valid_seen for the three ablation varian
 
 robustness: relabel  ## SR against the executor's failure rate: hindsight, llm_planner, open_loop on $(SPLIT) (LIMIT=N: a quick look)
 	$(HP) robustness --split $(SPLIT) $(if $(LIMIT),--limit $(LIMIT)) $(ARGS)
+
+estimate: setup  ## the bill before `make $(TABLE) LLM=...`: calls, tokens, $ (LIMIT=N episodes a split, default 20)
+	$(HP) estimate --table $(TABLE) --limit $(or $(LIMIT),20) $(ARGS)
 
 stats: setup  ## the expert's sub-goal lengths per task type (paper Table 4)
 	$(BIN)/hplan data stats --split valid_seen

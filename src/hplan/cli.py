@@ -446,3 +446,24 @@ def robustness(
     cfg = compose(overrides)
     paths = r.write(folder, split, Path(cfg.runs_dir) / "tables" / cfg.llm.name)
     console.print("robustness: " + ", ".join(str(p) for p in paths))
+
+
+@app.command(**OVERRIDES)
+@reports_errors
+def estimate(
+    ctx: typer.Context,
+    split: str = typer.Option(None, help="The eval's split (default: eval.split)."),
+    table: str = typer.Option(None, help="A table's make target instead: table2, table3, table4 or table5."),
+    limit: int = typer.Option(None, min=1, help="Sample about N episodes per split and scale to the whole split."),
+) -> None:
+    """The bill before the run: calls, tokens and $ for the model llm= names, from an offline run of the same
+    stages in a private folder (`hplan estimate --table table3 --limit 20 llm=gpt-4-turbo`)."""
+    from hplan import estimate as e
+
+    with progress_bar() as bar:
+        bill = e.estimate(
+            list(ctx.args), split, table, limit, lambda what, total: _counting_bar(bar, what, total, "offline SR")
+        )
+    console.print(e.table(bill))
+    for line in e.notes(bill):
+        console.print(line, highlight=False, soft_wrap=True, markup=False)
