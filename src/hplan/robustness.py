@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +63,8 @@ def _runs(folder: Path, split: str, planners: Sequence[str]) -> dict[float, dict
         for planner in planners:
             if (rate_folder / f"{planner}-{split}" / "metrics.json").is_file():
                 run = load_run(rate_folder, planner, split)
-                found.setdefault(float(run.metrics["executor"]["interact_failure_prob"]), {})[planner] = run
+                rate = float(run.metrics["executor"]["interact_failure_prob"])
+                found.setdefault(rate, {})[planner] = replace(run, name=f"{run.name} at {rate:g}")
     if not found:
         raise UsageError(f"no robustness runs of {split} under {folder}: run `hplan robustness --split {split}` first")
     return dict(sorted(found.items()))
@@ -105,7 +107,7 @@ def plot(df: pd.DataFrame, title: str, out: Path) -> list[Path]:
 
     planners = [c for c in df.columns if not c.endswith((" lo", " hi"))]
     rates = [float(r) for r in df.index]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(7.6, 4.2))
     for planner in planners:
         (line,) = ax.plot(rates, df[planner], marker="o", label=planner)
         ax.fill_between(rates, df[f"{planner} lo"], df[f"{planner} hi"], color=line.get_color(), alpha=0.18)
@@ -114,8 +116,8 @@ def plot(df: pd.DataFrame, title: str, out: Path) -> list[Path]:
     ax.set_xticks(rates)
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(title="planner (band: 95 % trial-clustered bootstrap)")
-    ax.set_title(title, fontsize=9)
+    ax.legend(title="planner", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    ax.set_title(f"{title}\nbands: 95 % intervals, bootstrap clustered by trial", fontsize=9)
     fig.tight_layout()
     paths = [out.with_suffix(".png"), out.with_suffix(".svg")]
     with matplotlib.rc_context({"svg.hashsalt": "hplan"}):
