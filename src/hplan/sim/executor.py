@@ -8,15 +8,16 @@ looks at the task's goal:
   1. one the action changes: for OpenObject a closed instance, for CloseObject and PutObject an open one,
      for ToggleObjectOn/Off one that is off/on; for PickupObject one it has not put down itself unless an
      appliance acted on it since (it was put there to be cleaned, heated or cooled);
-  2. for PickupObject, one inside the receptacle it last worked at; for every other action, the instance of
-     that type it last acted on, or the faucet of the basin it last worked at. So the two objects of a
-     pick-two go into one receptacle, the fridge it opened is the one it closes, and the water runs into
-     the basin it just filled.
+  2. for PickupObject, one inside the receptacle it last worked at; for a Faucet, the one of the basin it
+     last worked at; for every other action, the instance of that type it last acted on. So the two objects
+     of a pick-two go into one receptacle, the fridge it opened is the one it closes, and the water runs
+     into the basin it just filled.
   Ties break by id.
 - Looking inside. A sub-goal on a movable object right after an OpenObject whose receptacle does not hold
   one (the object is in another cabinet or drawer than the one opened) first opens the other closed
   instances of that receptacle's type, nearest first (exploring for more once it knows no more), closing
-  again each that lacks it, until one shows it; every open and close costs a step like any interaction.
+  again each that lacks it, until one shows it; every open and close costs a step like any interaction
+  (the failure model leaves these alone).
 - Exploring. When it knows no instance of the type (for PickupObject: none but those it put down itself, as
   picking up again means another one), it walks to the viewpoints of the room (the receptacles'
   interaction poses, then the fixed objects), nearest first, looking around at each, until one is seen; if
@@ -162,7 +163,8 @@ class Executor:
         if sg.action == "PickupObject":
             here = [o for o in preferred if self.here in self.world.ancestors(o.id)]
         else:
-            here = [o for o in preferred if o.id == self.last_used.get(o.type) or self._acts_on_here(o)]
+            here = [o for o in preferred if self._acts_on_here(o)]
+            here = here or [o for o in preferred if o.id == self.last_used.get(o.type)]
         preferred = here or preferred
         pool = preferred or candidates
         return min(pool, key=lambda o: (self.world.distance(o), o.id)), ("ok", "")
