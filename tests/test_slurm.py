@@ -24,7 +24,9 @@ from hplan.stages.pipeline import eval_dir
 pytestmark = [pytest.mark.slow, pytest.mark.slurm]
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-SPLIT, LIMIT, SHARDS = "valid_unseen", 6, 2  # 3 episodes a shard: the kill lands after the first
+# 10 episodes a shard: the kill follows the first record, and lands in a job with ~9 episodes to go (a cancelled
+# job runs on for a few seconds until SIGKILL)
+SPLIT, LIMIT, SHARDS = "valid_unseen", 20, 2
 EVENT_S = 900  # the bound on any one wait below: a failure past it, never a pause
 
 
