@@ -28,9 +28,10 @@ from hplan.alfred.vocab import (
 # objectId): (greatest horizontal distance, lowest and highest height above it), metres. Measured on the
 # expert's first pickups of all splits, each pose against the nearest instance of its recorded source type:
 # each bound holds 95 % of them, widened by a tenth horizontally and 5 cm up and down (types with under 20
-# pickups use DEFAULT_REACH). Placing every picked object by this rule alone agrees with its recorded source
-# for 83 % of them (68 % for the nearest compatible surface at any distance); a pose within no reach lies
-# on nothing ALFRED counts as a receptacle (the floor, a sink's rim, a stand).
+# pickups use DEFAULT_REACH). Placed by this rule alone, 83 % of the picked objects land in their recorded
+# source type or, having none, in nothing (68 % with the former rule: an openable within 0.2 m, else the
+# nearest compatible surface at any distance or height). A pose within no reach lies on nothing ALFRED
+# counts as a receptacle (the floor, a sink's rim, a stand).
 REACH: dict[str, tuple[float, float, float]] = {
     "ArmChair": (0.47, 0.24, 0.73),
     "BathtubBasin": (1.11, -0.49, 0.83),
