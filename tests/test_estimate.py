@@ -126,10 +126,10 @@ def test_a_sample_is_every_kth_episode_scaled_to_the_split(base, six):
 
 def test_a_table_target_counts_collect_and_relabel_once(base):
     bill = estimate([*base, "llm=gpt-4-turbo"], table="table3", limit=1)
-    jobs = [(r.name, r.split) for r in bill.rows]
-    assert jobs[:2] == [("collect", "pool"), ("relabel", "pool")]
+    jobs = [(r.stage, r.name, r.split) for r in bill.rows]
+    assert jobs[:2] == [("collect", "collect", "pool"), ("relabel", "relabel", "pool")]
     planners = ("hindsight", "no_adapter", "no_hindsight")
-    assert jobs[2:] == [(f"eval {p}", s) for p in planners for s in ("valid_seen", "valid_unseen")]
+    assert jobs[2:] == [("eval", p, s) for p in planners for s in ("valid_seen", "valid_unseen")]
     collect, relabel = bill.rows[:2]
     assert (collect.measured, collect.total) == (1, 14)  # the base config collects 14 pool tasks
     assert relabel.use.calls == Counter(think=1, completion=1, critic_relabel=1)

@@ -16,8 +16,9 @@ model,
   without a call (none when the target caches nothing);
 - the calls made are priced by `price_usd` (llm.price_*_per_mtok, else litellm's price table).
 
-With `limit`, each split is sampled (every K-th episode, about `limit` of them, spread over the split) and
-its figures scaled to the whole split. The offline learner's trajectories stand in for the model's, so the
+With `limit`, each split is sampled (every K-th episode, about `limit` of them, spread over the split), and
+collect and relabel run on `limit` pool tasks (task types in turn, as collect.limit takes them); each job's
+figures are scaled to the whole. The offline learner's trajectories stand in for the model's, so the
 figures are an estimate.
 """
 
@@ -123,7 +124,8 @@ class Row:
 
     @property
     def name(self) -> str:
-        return f"eval {self.planner}" if self.stage == "eval" else self.stage
+        """The job as the table names it: the stage, or the planner an eval runs."""
+        return self.planner if self.stage == "eval" else self.stage
 
     @property
     def per_episode(self) -> Use:
@@ -207,7 +209,7 @@ def estimate(
     progress: Progress = lambda description, total: lambda record: None,
 ) -> Estimate:
     """The bill of `hplan eval --split <split> <args>` (the stages it needs included), or of a table's make
-    target with `table`, for the model `args` name; `limit` samples each split."""
+    target with `table`, for the model `args` name; `limit` samples each split and the pool tasks."""
     started = time.monotonic()
     target = compose(args)
     if issubclass(backend_class(target.llm), OfflineBackend):
@@ -321,19 +323,22 @@ def recorded(run: Callable[[], Any]) -> list[Request]:
 
 
 def _usd(x: float | None) -> str:
-    return "unknown" if x is None else f"${x:,.2f}"
+    """Dollars, to the cent below $1,000 (an estimate's thousands have no cents worth showing)."""
+    if x is None:
+        return "unknown"
+    return f"${x:,.0f}" if x >= 1000 else f"${x:,.2f}"
 
 
 def table(e: Estimate) -> Table:
     """Each job's figures over its whole split, and per episode below them; then the target's total."""
-    title = f"estimate for {e.model}: calls, cache hits, tokens (prompt, completion) and dollars"
-    t = Table(title=title, title_justify="left", box=box.SIMPLE, pad_edge=False)
+    title = f"estimate for {e.model}: calls, cache hits, tokens and dollars"
+    t = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True)
     for col in ("job", "split", "episodes", "calls", "hits", "prompt", "compl.", "$"):
-        t.add_column(col, justify="left" if col in ("job", "split") else "right")
+        t.add_column(col, justify="left" if col in ("job", "split") else "right", no_wrap=True)
     for r in e.rows:
         episodes = str(r.total) if r.measured == r.total else f"{r.measured} of {r.total}"
         t.add_row(r.name, r.split, episodes, *_figures(r.whole))
-        t.add_row("  per episode", "", "", *_figures(r.per_episode), style="dim")
+        t.add_row("  per ep.", "", "", *_figures(r.per_episode), style="dim")
     t.add_row("total", "", "", *_figures(e.total), style="bold")
     return t
 
@@ -357,7 +362,7 @@ def notes(e: Estimate) -> list[str]:
     lines = ["calls per episode by role:"]
     for r in e.rows:
         roles = ", ".join(f"{role} {n:.1f}" for role, n in sorted(r.per_episode.calls.items()))
-        lines.append(f"  {r.name} {r.split}: {roles or 'none'}")
+        lines.append(f"  {r.stage} {r.name + ' ' if r.stage == 'eval' else ''}{r.split}: {roles or 'none'}")
     total = e.total
     lines += [
         f"prices: {e.priced_by}",
