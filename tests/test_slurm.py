@@ -1,5 +1,5 @@
 """Scale-out on a real SLURM cluster (issue 14): the one-node cluster of scripts/slurm-up (munged, slurmctld,
-slurmd) runs the sharded sweep a user types, through Hydra's submitit launcher and conf/hydra/launcher/slurm.yaml.
+slurmd) runs the sharded sweep a user types, through Hydra's submitit launcher and hplan/conf/hydra/launcher/slurm.yaml.
 The merged run is byte-identical to the same eval in one process, the two jobs share one response cache without
 paying a request twice, and a job killed with scancel part way resumes when the sweep is run again."""
 
