@@ -1,0 +1,82 @@
+"""An offline eval's results depend on nothing but its command (issue 9 item 2, issue 11 §2): from fresh
+caches, a run resumed with a larger --limit, a run killed with SIGKILL after k records and rerun, and runs
+with 1, 2 or 4 threads write the same episodes.jsonl and metrics.json, byte for byte, as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+SPLIT, LIMIT = "valid_seen", 12
+RESULTS = ("episodes.jsonl", "metrics.json")
+
+
+@pytest.fixture(scope="module")
+def data(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
+    """Overrides naming the data and a pool made once (the pool does not involve the encoder)."""
+    pool = tmp_path_factory.mktemp("determinism") / "gt.jsonl"
+    data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"pool.path={pool}"]
+    made = subprocess.run([sys.executable, "-m", "hplan", "pool", *data], capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    return data
+
+
+def hplan_eval(data: list[str], work: Path, limit: int, threads: int = 2) -> subprocess.Popen:
+    """The eval in its own process, with its own LLM and encoder caches under `work` (fresh on first use).
+    The commit stamp is pinned: others may commit while the test runs, and it is provenance, not a result."""
+    command = [
+        *(sys.executable, "-m", "hplan", "eval", "--split", SPLIT, "--limit", str(limit), *data),
+        *("planner=no_hindsight", "eval.concurrency=2", f"runs_dir={work}", f"eval.dir={work}/eval"),
+        *(f"llm.cache_path={work}/llm.sqlite", f"encoder.cache_dir={work}/encoders"),
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "GIT_DIR": os.devnull}
+    return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc: subprocess.Popen) -> None:
+    _, err = proc.communicate()
+    assert proc.returncode == 0, err
+
+
+def records(work: Path) -> int:
+    """The records in the run's episodes.jsonl so far (its run folder is the one under eval.dir)."""
+    path = next((work / "eval").glob("*/episodes.jsonl"), None)
+    return len(path.read_bytes().splitlines()) - 1 if path else 0
+
+
+def results(work: Path) -> dict[str, bytes]:
+    (folder,) = (work / "eval").iterdir()
+    return {name: (folder / name).read_bytes() for name in RESULTS}
+
+
+@pytest.mark.slow
+def test_results_do_not_depend_on_resumes_kills_or_threads(data, tmp_path):
+    finish(hplan_eval(data, tmp_path / "whole", LIMIT))
+    whole = results(tmp_path / "whole")
+
+    for threads in (1, 4):
+        finish(hplan_eval(data, tmp_path / f"threads-{threads}", LIMIT, threads))
+        assert results(tmp_path / f"threads-{threads}") == whole, f"{threads} threads vs 2"
+
+    finish(hplan_eval(data, tmp_path / "longer", 3))
+    finish(hplan_eval(data, tmp_path / "longer", LIMIT))
+    assert results(tmp_path / "longer") == whole, "--limit 3, then --limit 12"
+
+    killed = tmp_path / "killed"
+    for k in (1, 5):  # killed once k records are on disk: the next episodes are mid-way, their answers cached
+        proc = hplan_eval(data, killed, LIMIT)
+        while records(killed) < k:
+            assert proc.poll() is None, f"the eval ended before its record {k}: {proc.communicate()[1]}"
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        assert records(killed) < LIMIT
+    finish(hplan_eval(data, killed, LIMIT))
+    assert results(killed) == whole, "killed after 1 and 5 records, rerun"
