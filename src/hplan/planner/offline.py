@@ -52,8 +52,9 @@ from hplan.planner.prompt import (
 from hplan.retrieval import Encoder, type_phrase, unit_rows
 
 DESCRIPTION = "offline in-context backend (no LLM)"
-# Part of the model name its answers are cached under: bump it whenever the learner answers differently.
-VERSION = 3
+# Part of the model name its answers are cached under: bump it whenever the learner (or the encoder it
+# grounds with) answers differently.
+VERSION = 4
 MENTION_THRESHOLD = 0.55  # cosine similarity above which a phrase names an object type
 SEEN_BONUS = 0.05
 _STOP_WORDS = frozenset(
