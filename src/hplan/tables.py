@@ -19,7 +19,7 @@ import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -174,7 +174,7 @@ class Provenance:
                 f"config {m.get('config_hash', 'unknown')}"
                 + (", with step-by-step instructions" if r.step_instructions else "")
             )
-        partial = [r.name for r in self.runs if _is_subset(r.metrics)]
+        partial = list(dict.fromkeys(r.name for r in self.runs if _is_subset(r.metrics)))
         if partial:
             out.append(
                 f"note: {', '.join(partial)} ran fewer episodes than their split holds (eval.limit or shards): "
@@ -476,7 +476,7 @@ def table3(
     Given several eval folders (one per pool seed), every figure pools the seeds' episodes and each rate has
     beside it the mean and standard deviation of the per-seed figures."""
     dirs = [Path(eval_dir)] if isinstance(eval_dir, str | Path) else [Path(d) for d in eval_dir]
-    runs = {p: {split: [load_run(d, p, split) for d in dirs] for split in splits} for p in ABLATIONS}
+    runs = {p: {split: [_seed_run(d, p, split, len(dirs)) for d in dirs] for split in splits} for p in ABLATIONS}
     used = [r for by_split in runs.values() for seeds in by_split.values() for r in seeds]
     base, paper_base = runs["hindsight"], PAPER_TABLE3["hindsight"]
     rows = {}
@@ -507,6 +507,12 @@ def table3(
     if len(dirs) > 1:
         notes += _seed_lines(runs, dirs)
     return df, Provenance(title, used, notes)
+
+
+def _seed_run(eval_dir: Path, planner: str, split: str, seeds: int) -> Run:
+    """A run of table3, named with its eval folder when there is one per pool seed."""
+    run = load_run(eval_dir, planner, split)
+    return replace(run, name=f"{run.name} in {eval_dir.name}") if seeds > 1 else run
 
 
 def _seed_rates(seeds: Sequence[Run], split: str) -> dict[str, float]:
