@@ -9,6 +9,7 @@ import gc
 import json
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,7 @@ from typer.testing import CliRunner
 from hplan.cli import app
 from hplan.config import compose
 from hplan.errors import UsageError
-from hplan.estimate import Ledger, estimate, recorded
+from hplan.estimate import Estimate, Ledger, Row, Use, estimate, notes, recorded
 from hplan.llm.backends import BudgetExceeded, Request
 from hplan.llm.cache import ResponseCache, request_key
 from hplan.llm.server import LoopbackServer
@@ -134,6 +135,17 @@ def test_a_table_target_counts_collect_and_relabel_once(base):
     assert (collect.measured, collect.total) == (1, 14)  # the base config collects 14 pool tasks
     assert relabel.use.calls == Counter(think=1, completion=1, critic_relabel=1)
     assert bill.total.calls.total() == pytest.approx(sum(r.whole.calls.total() for r in bill.rows))
+
+
+@pytest.mark.parametrize(
+    ("cost", "says"),
+    [(None, "llm.max_cost_usd=5 needs a price: the run refuses to start"), (12.0, "llm.max_cost_usd=5 stops the run")],
+)
+def test_the_notes_say_what_the_budget_will_do(cost, says):
+    use = Use(Counter(actor=4), 1, 1000, 100, cost, cost)
+    bill = Estimate("m", [Row("eval", "hindsight", "valid_seen", 2, 4, use)], "prices", True, 5.0, 1.0)
+    assert any(line.startswith(f"budget: {says}") for line in notes(bill))
+    assert not any("budget" in line for line in notes(replace(bill, budget_usd=None)))
 
 
 def snapshot(*folders: Path) -> dict[str, tuple[int, int]]:

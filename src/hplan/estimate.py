@@ -383,7 +383,12 @@ def notes(e: Estimate) -> list[str]:
         )
     if any(r.stage != "eval" for r in e.rows):
         lines.append("collect and relabel run once per model and pool; `make` reuses them, and every eval, once made")
-    if e.budget_usd is not None and total.cost_usd is not None and total.cost_usd > e.budget_usd:
+    if e.budget_usd is not None and total.cost_usd is None:
+        lines.append(
+            f"budget: llm.max_cost_usd={e.budget_usd:g} needs a price: the run refuses to start until "
+            "llm.price_in_per_mtok and llm.price_out_per_mtok are set"
+        )
+    elif e.budget_usd is not None and total.cost_usd > e.budget_usd:
         lines.append(
             f"budget: llm.max_cost_usd={e.budget_usd:g} stops the run once that is spent; raise it to finish in one "
             "go (a rerun resumes from the cache)"
