@@ -93,12 +93,13 @@ test: setup  ## the whole test suite (what CI runs)
 quick: setup  ## the fast tests only
 	$(BIN)/python -m pytest -q -m "not slow"
 
-bench: setup  ## speed and memory targets, printed
+bench: relabel  ## speed and memory targets, printed
 	$(BIN)/python benchmarks/bench_replay.py
 	$(BIN)/python benchmarks/bench_llm.py
 	$(BIN)/python benchmarks/bench_robust.py
 	$(BIN)/python benchmarks/bench_adapter.py
 	$(BIN)/python benchmarks/bench_intervals.py
+	$(BIN)/python benchmarks/bench_beam.py data/pools/gt-20x-seed0.jsonl data/pools/hind-offline-20x-seed0.jsonl
 
 lint: setup
 	$(BIN)/ruff check src tests benchmarks
