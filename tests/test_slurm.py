@@ -19,6 +19,8 @@ import pytest
 
 from hplan.config import compose
 from hplan.llm.cache import ResponseCache
+from hplan.llm.server import Faults, LoopbackServer
+from hplan.planner.offline import VERSION
 from hplan.stages.pipeline import eval_dir
 
 pytestmark = [pytest.mark.slow, pytest.mark.slurm]
@@ -27,6 +29,7 @@ SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 # 10 episodes a shard: the kill follows the first record, and lands in a job with ~9 episodes to go (a cancelled
 # job runs on for a few seconds until SIGKILL)
 SPLIT, LIMIT, SHARDS = "valid_unseen", 20, 2
+LATENCY_S = 0.1  # per LLM call: an episode of ~60 calls takes seconds, a job of 10 far longer than a kill
 EVENT_S = 900  # the bound on any one wait below: a failure past it, never a pause
 
 
@@ -94,7 +97,23 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
             f"pool.path={tmp_path / 'gt.jsonl'}", "planner=no_hindsight"]  # fmt: skip
     made = _hplan(cluster, tmp_path, "pool", *data)
     assert made.returncode == 0, made.stderr
+    # the offline answers, recorded once, then served over HTTP with latency: an episode then takes seconds,
+    # so that the kill below lands part way whatever the machine's speed (an event the test controls, not a
+    # guess of how long the offline learner takes)
+    record = [*data, f"runs_dir={tmp_path / 'record'}", f"llm.cache_path={tmp_path / 'record.sqlite'}"]
+    recorded = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *record)
+    assert recorded.returncode == 0, recorded.stderr
+    answers = ResponseCache(tmp_path / "record.sqlite")
+    server = LoopbackServer(answers=answers.answers(), faults=Faults(latency_s=LATENCY_S)).start()
+    answers.close()
+    http = ["llm=openai_compatible", f"llm.api_base={server.base_url}", f"llm.model=openai/offline-v{VERSION}"]
+    try:
+        _sweep_and_compare(cluster, tmp_path, [*data, *http])
+    finally:
+        server.stop()
 
+
+def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str]) -> None:
     one = [*data, f"runs_dir={tmp_path / 'one'}", f"llm.cache_path={tmp_path / 'one.sqlite'}"]
     started = time.monotonic()
     alone = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
