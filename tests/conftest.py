@@ -109,3 +109,21 @@ def prompts(monkeypatch) -> list:
 def records(path: Path) -> list[dict]:
     """The records of a JSONL artifact, its header left out."""
     return [r for r in (json.loads(x) for x in path.read_text().splitlines()) if r.get("kind") != "header"]
+
+
+def made_through_the_cli(alfred_root: Path, cache_dir: Path, root: Path) -> list[str]:
+    """A pool, 14 collected rollouts and their hindsight pool under `root`, made with `hplan pool`, `collect`
+    and `relabel` as a user types them: the overrides that point at them."""
+    from typer.testing import CliRunner
+
+    from hplan.cli import app
+
+    common = [
+        f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
+        f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
+        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14",
+    ]  # fmt: skip
+    for command in ("pool", "collect", "relabel"):
+        result = CliRunner().invoke(app, [command, *common])
+        assert result.exit_code == 0, result.output
+    return common

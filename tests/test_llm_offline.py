@@ -116,7 +116,7 @@ def test_offline_and_litellm_over_http_parse_identically(encoder, pool, tmp_path
         query = Sample(s.task, s.seen, s.pddl, s.steps[:2])
         prompts += [
             Prompt("adapter", examples, Sample(s.task, s.seen)),
-            Prompt("actor", examples, query, tags=("gt",)),
+            Prompt("actor", examples, query),
             Prompt("critic", tuple(c for e in examples for c in gt_critic_samples(e)), query),
         ]
     cache = ResponseCache(tmp_path / "offline.sqlite")

@@ -187,7 +187,6 @@ def test_the_offline_learner_reads_only_the_rendered_messages(base, prompts, enc
                 replace(e, instructions=("secret",) if not p.instructions else e.instructions, state="secret")
                 for e in p.examples
             ),  # fmt: skip
-            tags=("other",),
         )
         assert hidden.messages() == p.messages()
         assert learner.answer_messages(hidden.messages()) == learner.answer_messages(p.messages())

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import made_through_the_cli
 from typer.testing import CliRunner
 
 from hplan.artifacts import JsonlLog, read_jsonl, write_jsonl
@@ -187,15 +188,7 @@ def test_an_eval_resumes_a_log_that_lost_its_last_newline(work, tmp_path):
 def work(alfred_root, cache_dir, tmp_path_factory):
     """A pool, 14 collected rollouts and their hindsight pool, made once: the overrides that point at them."""
     root = tmp_path_factory.mktemp("lost")
-    common = [
-        f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
-        f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
-        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14",
-    ]  # fmt: skip
-    for command in ("pool", "collect", "relabel"):
-        result = hplan(command, *common)
-        assert result.exit_code == 0, result.output
-    return root, common
+    return root, made_through_the_cli(alfred_root, cache_dir, root)
 
 
 def _eval(common: list[str], eval_dir: Path, cache: Path, limit: int = 10) -> list[str]:

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import made_through_the_cli
 from typer.testing import CliRunner
 
 from hplan.cli import app
@@ -26,15 +27,7 @@ runner = CliRunner()
 def work(alfred_root, cache_dir, tmp_path_factory):
     """A pool, collected rollouts and a hindsight pool, made once: the overrides that point at them."""
     root = tmp_path_factory.mktemp("robust")
-    common = [
-        f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
-        f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
-        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14",
-    ]  # fmt: skip
-    for command in ("pool", "collect", "relabel"):
-        result = runner.invoke(app, [command, *common])
-        assert result.exit_code == 0, result.output
-    return root, common
+    return root, made_through_the_cli(alfred_root, cache_dir, root)
 
 
 def hplan(*args: str):

@@ -252,9 +252,9 @@ def _counting_bar(bar: Progress, description: str, total: int, label: str = "SR"
 
 
 def _describe(cfg: Any) -> str:
-    from hplan.models import Models
+    from hplan.models import backend_class
 
-    return f"planner {cfg.planner.name}, {Models(cfg).llm.description}, symbolic executor"
+    return f"planner {cfg.planner.name}, {backend_class(cfg.llm).describe(cfg.llm)}, symbolic executor"
 
 
 @app.command(**OVERRIDES)

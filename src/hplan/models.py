@@ -40,7 +40,7 @@ class Models:
         c = self.cfg.llm
         cache = ResponseCache(Path(c.cache_path), c.cache_sampled) if c.cache_path else None
         backend = build(c.backend, "llm.backend")(c, cache, lambda: self.encoder)
-        return LLM(backend, backend.model, backend.description, c.temperature)
+        return LLM(backend, backend.model, type(backend).describe(c), c.temperature)
 
     def totals(self) -> UsageTotals | None:
         """What the LLM backend used, or None when the run never built one (oracle, replay)."""

@@ -128,10 +128,11 @@ class Backend(abc.ABC):
     label: ClassVar[str]  # what the metrics and tables call this kind of backend
     model: str  # the model name its requests carry and the cache records
 
-    @property
-    def description(self) -> str:
-        """What made the answers, as every table and summary says it."""
-        return f"{self.model} through {self.label}"
+    @classmethod
+    def describe(cls, llm: Any) -> str:
+        """What made an `llm` config's answers, as every table and summary says it (known before the backend
+        is built, so that a command's header builds nothing)."""
+        return f"{llm.model} through {cls.label}"
 
     async def acomplete(self, request: Request) -> Completion:
         """The cached answer if there is one, else the backend's own, recorded in the cache. The request is

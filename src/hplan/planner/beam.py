@@ -125,12 +125,12 @@ class EpisodePrompts:
     def query(self, pddl: PddlArgs | None, seen: tuple[str, ...], steps: tuple[Step, ...]) -> Sample:
         return Sample(self.task, seen, pddl, steps, state=state_text(steps))
 
-    async def _actor(self, examples: tuple[Sample, ...], tag: str, n: int, query: Sample) -> list[Subgoal]:
+    async def _actor(self, examples: tuple[Sample, ...], n: int, query: Sample) -> list[Subgoal]:
         """Up to n distinct actions from one reply that lists them (one call, whatever n: a model at
         temperature 0 would give n identical samples)."""
         if n < 1 or not examples:
             return []
-        prompt = Prompt("actor", examples, query, knowledge=self.knowledge, n=n, tags=(tag,))
+        prompt = Prompt("actor", examples, query, knowledge=self.knowledge, n=n)
         actions = await self.calls.ask(prompt, lambda t: parse_actions(t, stop_at_stop=False), [])
         return list(dict.fromkeys(legal(self.mapper, g, query.seen) for g in actions))[:n]
 
@@ -140,8 +140,8 @@ class EpisodePrompts:
         w = self.planner.width
         n_hind = w // 2 if self.planner.hindsight and self.hind_examples else 0
         gt, hind = await asyncio.gather(
-            self._actor(self.gt_examples, "gt", w - n_hind, query),
-            self._actor(self.hind_examples, "hindsight", n_hind, query),
+            self._actor(self.gt_examples, w - n_hind, query),
+            self._actor(self.hind_examples, n_hind, query),
         )
         return list(dict.fromkeys(gt + hind))
 

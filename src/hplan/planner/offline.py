@@ -195,8 +195,8 @@ class OfflineBackend(Backend):
         learner never replays an old one's cached answers."""
         return cls(encoder(), cache, f"{llm.model}-v{VERSION}")
 
-    @property
-    def description(self) -> str:
+    @classmethod
+    def describe(cls, llm: Any) -> str:
         return DESCRIPTION
 
     async def _answer(self, request: Request) -> Completion:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import cache
 from importlib.resources import files
 
@@ -107,7 +107,6 @@ class Prompt:
     knowledge: bool = True  # whether transcripts carry "Your knowledge about this task is" (no_adapter: off)
     instructions: bool = False  # whether they carry the step-by-step instructions (LLM-Planner "low inst.")
     n: int = 1  # how many distinct actions an Actor is asked for
-    tags: tuple[str, ...] = field(default=(), compare=False)  # what the examples are (e.g. "gt", "hindsight")
 
     @property
     def max_tokens(self) -> int:
@@ -204,7 +203,7 @@ class PromptFormatError(ValueError):
 
 
 def parse_messages(messages: Sequence[tuple[str, str]]) -> Prompt:
-    """The `Prompt` a rendering came from, as far as the rendering shows it (`tags` are not shown)."""
+    """The `Prompt` a rendering came from, as far as the rendering shows it."""
     roles = {role_text(r): r for r in ROLES}
     if len(messages) != 2 or messages[0][1] not in roles:
         raise PromptFormatError("not a prompt rendered by hplan (unknown system text)")
