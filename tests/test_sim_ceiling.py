@@ -9,7 +9,7 @@ import pytest
 
 from hplan.alfred.dataset import load_episodes
 from hplan.alfred.metrics import summarize
-from hplan.config import ExecutorConfig
+from hplan.stages.pipeline import environment
 from hplan.stages.replay import failure_causes, replay_episode, score
 
 
@@ -18,10 +18,10 @@ from hplan.stages.replay import failure_causes, replay_episode, score
 def test_expert_replay_is_perfect_and_the_type_level_ceiling_is_at_least_98_percent(split, cfg):
     root = Path(cfg.data.root)
     episodes = load_episodes(root, cfg.data.split_file, split, Path(cfg.data.cache_dir))
-    settings = ExecutorConfig(**cfg.executor)
+    env = environment(cfg)
     expert, typed = [], []
     for e in episodes:  # both plans episode by episode, so that each trial's world is built once
-        expert.append(replay_episode(e, root, settings, "expert"))
-        typed.append(replay_episode(e, root, settings, "expert-types"))
+        expert.append(replay_episode(e, env, "expert"))
+        typed.append(replay_episode(e, env, "expert-types"))
     assert all(r["goal"]["success"] for r in expert) and failure_causes(expert) == {}
     assert summarize([score(r) for r in typed])["overall"]["SR"] >= 0.98

@@ -10,20 +10,18 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig
 
 from hplan.alfred.dataset import Episode, Trial
-from hplan.alfred.goals import goal_conditions
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.alfred.rollout import STOP, Subgoal
 from hplan.artifacts import header, run_folder, write_json, write_jsonl
-from hplan.config import ExecutorConfig
+from hplan.env import Environment, run_subgoals
 from hplan.errors import UsageError
-from hplan.sim.executor import start_episode
+from hplan.stages.pipeline import environment
 
 # Each plan's rollout of a trial.
 PLANS: dict[str, Callable[[Trial], tuple[Subgoal, ...]]] = {
@@ -33,25 +31,23 @@ PLANS: dict[str, Callable[[Trial], tuple[Subgoal, ...]]] = {
 }
 
 
-def replay_episode(episode: Episode, root: Path, executor_cfg: Any, plan: str) -> dict[str, Any]:
+def replay_episode(episode: Episode, env: Environment, plan: str) -> dict[str, Any]:
     """One episode's record: its ids, the rollout, feedback per step, final conditions and budgets."""
-    ex = start_episode(episode.trial, root, executor_cfg, episode.id)
-    steps = []
-    for subgoal in PLANS[plan](episode.trial):
-        if ex.done:
-            break
-        feedback = ex.step(subgoal)
-        steps.append({"subgoal": str(subgoal), **asdict(feedback)})
-    satisfied, total = goal_conditions(episode.trial.task_type, episode.trial.pddl, ex.world)
+    world = env.start(episode)
+    subgoals = PLANS[plan](episode.trial)
+    steps = [
+        {"subgoal": str(g), "success": f.success, "message": f.message, "cause": f.cause, "steps": f.steps}
+        for g, f in zip(subgoals, run_subgoals(world, list(subgoals)), strict=False)
+    ]
     return {
         "kind": "episode",
         **episode.ids(),
         "plan": plan,
         "steps": steps,
-        "goal": {"satisfied": satisfied, "total": total, "success": satisfied == total},
-        "low_steps": ex.steps,
-        "failed_actions": ex.fails,
-        "end_reason": ex.end_reason,
+        "goal": world.score().as_dict(),
+        "low_steps": world.low_steps,
+        "failed_actions": world.fails,
+        "end_reason": world.end_reason,
         "expert_len": episode.trial.low_len,
     }
 
@@ -78,11 +74,10 @@ def run_replay(
     """Replay `episodes`, write episodes.jsonl and metrics.json into `out_dir`, return the metrics."""
     if plan not in PLANS:
         raise UsageError(f"unknown plan {plan!r}: choose one of {', '.join(PLANS)}")
-    root = Path(cfg.data.root)
-    settings = ExecutorConfig(**cfg.executor)  # read once: a DictConfig is slow to read per episode
+    env = environment(cfg)
     records = []
     for episode in episodes:
-        records.append(replay_episode(episode, root, settings, plan))
+        records.append(replay_episode(episode, env, plan))
         on_episode(records[-1])
     metrics = {
         "stage": "replay",
