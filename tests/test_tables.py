@@ -509,3 +509,43 @@ def test_tables_command_reads_one_eval_folder_per_pool_seed(tmp_path):
     for bad in ("0", "0,x"):
         refused = CliRunner().invoke(app, ["tables", "--table", "table3", "--seeds", bad, *common])
         assert refused.exit_code == 2 and "--seeds" in refused.stderr and len(refused.stderr.splitlines()) == 1
+
+
+def test_the_tables_command_lists_makes_and_refuses_by_the_registry(tmp_path, monkeypatch):
+    """A table registered at run time is listed, made by `hplan tables --table <it>` and priced nowhere it
+    names no planners; an unregistered name is refused with the registered ones."""
+    from typer.testing import CliRunner
+
+    from hplan.cli import app
+
+    write_run(tmp_path / "eval" / "offline" / "seed0", "hindsight", "valid_seen", sr=0.25)
+    monkeypatch.setattr(tables, "TABLES", dict(tables.TABLES))
+
+    def toy(src: tables.Sources) -> tuple[pd.DataFrame, tables.Provenance]:
+        run = tables.load_run(src.eval_dir, "hindsight", "valid_seen")
+        df = pd.DataFrame({"SR": [tables._pct(run.figures()["SR"])]}, index=["hindsight"])
+        return df, tables.Provenance("Toy: the base method's SR", [run], [])
+
+    tables.register("toy", "the base method's SR on valid_seen", ("hindsight",), toy)
+    common = [f"runs_dir={tmp_path}", "--out", str(tmp_path / "out")]
+    listed = CliRunner().invoke(app, ["tables", "--list"])
+    assert listed.exit_code == 0 and all(name in listed.output for name in tables.TABLES)
+    assert "the base method's SR on valid_seen" in listed.output
+    made = CliRunner().invoke(app, ["tables", "--table", "toy", *common])
+    assert made.exit_code == 0, made.output
+    assert read_csv(tmp_path / "out" / "toy.csv").loc["hindsight", "SR"] == 25.0
+    refused = CliRunner().invoke(app, ["tables", "--table", "table9", *common])
+    assert refused.exit_code == 2 and "unknown table 'table9'" in refused.stderr and "toy" in refused.stderr
+
+
+def test_seeds_with_a_table_that_does_not_pool_them_is_refused(tmp_path):
+    from typer.testing import CliRunner
+
+    from hplan.cli import app
+
+    for seed in (0, 1):
+        ablation_runs(tmp_path / "eval" / "offline" / f"seed{seed}")
+    common = [f"runs_dir={tmp_path}", "--out", str(tmp_path / "out")]
+    refused = CliRunner().invoke(app, ["tables", "--table", "table5", "--seeds", "0,1", *common])
+    assert refused.exit_code == 2 and "table3 only" in refused.stderr
+    assert not (tmp_path / "out" / "table5.md").exists()

@@ -384,13 +384,24 @@ def compare(
         console.print(line, highlight=False, soft_wrap=True)
 
 
+def _table_names(incomplete: str) -> list[str]:
+    """Shell completion of `--table`: the registered tables."""
+    from hplan.tables import TABLES
+
+    return [name for name in TABLES if name.startswith(incomplete)]
+
+
 @app.command(**OVERRIDES)
 @reports_errors
 def tables(
     ctx: typer.Context,
     which: list[str] = typer.Option(
-        None, "--table", help="table2, table3, table4, table5, failures or adapter (repeatable; default all)."
+        None,
+        "--table",
+        help="A registered table (repeatable; default all; `--list` names them).",
+        autocompletion=_table_names,
     ),
+    listing: bool = typer.Option(False, "--list", help="List the registered tables and exit."),
     out: Path = typer.Option(None, help="Where the .md, .csv and .tex files go (default: runs/tables/<llm>)."),
     seeds: str = typer.Option(None, help="table3 over these pool seeds, e.g. 0,1,2 (each seed's eval.dir)."),
 ) -> None:
@@ -398,20 +409,24 @@ def tables(
     from hplan import tables as t
     from hplan.stages.pipeline import episodes
 
+    if listing:
+        width = max(map(len, t.TABLES))
+        for spec in t.TABLES.values():
+            reads = ", ".join(spec.planners) or "every run present"
+            console.print(f"{spec.name:<{width}}  {spec.summary} (reads: {reads})", soft_wrap=True, highlight=False)
+        return
+    specs = [t.table_spec(name) for name in which or t.TABLES]
     cfg = compose(ctx.args)
+    dirs = [compose([*ctx.args, f"pool.seed={s}"]).eval.dir for s in _seed_list(seeds)] if seeds else [cfg.eval.dir]
+    sources = t.Sources(
+        tuple(Path(d) for d in dirs),
+        lambda: {s: split_stats(episodes(cfg, s))["subgoals_per_episode"].drop("all").to_dict() for s in t.SPLITS},
+    )
     out = out or Path(cfg.runs_dir) / "tables" / cfg.llm.name
-    for name in which or ["table2", "table3", "table4", "table5", "failures", "adapter"]:
-        if name == "table4":
-            expert = {s: split_stats(episodes(cfg, s))["subgoals_per_episode"].drop("all").to_dict() for s in t.SPLITS}
-            df, prov = t.table4(expert, cfg.eval.dir, planners=("hindsight", "no_adapter", "no_hindsight"))
-        elif name == "table3" and seeds:
-            df, prov = t.table3([compose([*ctx.args, f"pool.seed={s}"]).eval.dir for s in _seed_list(seeds)])
-        elif name in ("table2", "table3", "table5", "failures", "adapter"):
-            df, prov = getattr(t, name)(cfg.eval.dir)
-        else:
-            raise UsageError(f"unknown table {name!r}: choose table2, table3, table4, table5, failures or adapter")
-        paths = t.write_table(name, df, prov, out)
-        console.print(f"{name}: " + ", ".join(str(p) for p in paths))
+    for spec in specs:
+        df, prov = spec.make(sources)
+        paths = t.write_table(spec.name, df, prov, out)
+        console.print(f"{spec.name}: " + ", ".join(str(p) for p in paths))
         console.print(t.to_markdown(df, prov.lines()), markup=False, highlight=False)
 
 

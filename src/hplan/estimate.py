@@ -47,15 +47,11 @@ from hplan.models import backend_class
 from hplan.planner.offline import OfflineBackend
 from hplan.planner.prompt import parse_messages
 from hplan.stages import pipeline
-from hplan.tables import ABLATIONS, PLANNERS, SPLITS
+from hplan.tables import SPLITS, TABLES
 
-# The planners each table's make target evaluates, on both valid splits, after collect and relabel (Makefile).
-TABLES: dict[str, tuple[str, ...]] = {
-    "table2": PLANNERS,
-    "table3": tuple(ABLATIONS),
-    "table4": tuple(ABLATIONS),
-    "table5": tuple(ABLATIONS),
-}
+# The planners each table's make target evaluates, on both valid splits, after collect and relabel (Makefile):
+# the registered tables that name theirs.
+TARGETS: dict[str, tuple[str, ...]] = {name: spec.planners for name, spec in TABLES.items() if spec.planners}
 POOL_TASKS = "pool"
 NOTE = (
     "This is an estimate: the offline learner (no LLM) planned these episodes, and a real model's trajectories "
@@ -241,12 +237,12 @@ def _jobs(target: DictConfig, args: Sequence[str], split: str | None, table: str
     if table is None:
         evals = [Job("eval", split or target.eval.split, choice)]
         needs_pool = bool(target.planner.get("hindsight", False))
-    elif table not in TABLES:
-        raise UsageError(f"unknown table {table!r}: choose {', '.join(TABLES)}")
+    elif table not in TARGETS:
+        raise UsageError(f"unknown table {table!r}: choose {', '.join(TARGETS)}")
     elif split or choice:
         raise UsageError(f"--table {table} runs its own planners on {' and '.join(SPLITS)}: drop --split and planner=")
     else:
-        evals = [Job("eval", s, p) for p in TABLES[table] for s in SPLITS]
+        evals = [Job("eval", s, p) for p in TARGETS[table] for s in SPLITS]
         needs_pool = True
     return [Job("collect"), Job("relabel"), *evals] if needs_pool else evals
 

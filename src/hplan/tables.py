@@ -2,6 +2,9 @@
 out, written as Markdown, CSV and LaTeX, each with a header that says how it was made.
 
 Every table function returns `(DataFrame, Provenance)`; `write_table` writes `<name>.md`, `.csv` and `.tex`.
+The tables `hplan tables` makes are registered in `TABLES` (`register`, at the end of this module): the CLI
+lists them, `hplan estimate --table` prices the planners they need, and a new table is a function and one
+`register` line.
 Rates are shown in percent with one decimal, sub-goal lengths with two; a missing figure is "—" in Markdown
 and LaTeX and an empty cell in CSV. A figure's companions are columns of their own in the CSV and join its
 cell in Markdown and LaTeX: `<c> lo` and `<c> hi` (its 95 % interval, hplan.intervals) as "[lo, hi]",
@@ -18,7 +21,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -823,3 +826,93 @@ def write_table(name: str, df: pd.DataFrame, header: Provenance | str, out_dir: 
         _write_atomic(path, render(df, lines))
         paths.append(path)
     return paths
+
+
+# --- the registry --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sources:
+    """What a registered table is made from: the eval folder of each pool seed (one unless `--seeds`), and
+    the expert's sub-goal lengths per split and task type (read from the dataset only when a table asks)."""
+
+    eval_dirs: tuple[Path, ...]
+    expert: Callable[[], Mapping[str, Mapping[str, float]]]
+
+    @property
+    def eval_dir(self) -> Path:
+        """The one eval folder of a table that does not pool seeds."""
+        if len(self.eval_dirs) > 1:
+            raise UsageError(
+                "--seeds pools the pool seeds in table3 only: add --table table3, or make the other tables for one "
+                "seed (pool.seed=N)"
+            )
+        return self.eval_dirs[0]
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """A table `hplan tables` makes: what it shows, the planners whose runs it reads on both valid splits
+    (what its make target evaluates; empty: whichever runs exist) and how it is made."""
+
+    name: str
+    summary: str
+    planners: tuple[str, ...]
+    make: Callable[[Sources], tuple[pd.DataFrame, Provenance]]
+
+
+TABLES: dict[str, TableSpec] = {}
+
+
+def register(name: str, summary: str, planners: Sequence[str], make: Callable[[Sources], Any]) -> None:
+    """Add a table to `hplan tables` (and `hplan estimate --table` when it names its planners)."""
+    if name in TABLES:
+        raise ValueError(f"table {name!r} is registered twice")
+    TABLES[name] = TableSpec(name, summary, tuple(planners), make)
+
+
+def table_spec(name: str) -> TableSpec:
+    """The registered table `name`; another name is a UsageError listing the tables there are."""
+    if name not in TABLES:
+        raise UsageError(
+            f"unknown table {name!r}: choose {', '.join(TABLES)} (`hplan tables --list` says what each shows)"
+        )
+    return TABLES[name]
+
+
+register(
+    "table2",
+    "SR and GC per planner on both valid splits, the paper's Table 2 beside",
+    PLANNERS,
+    lambda src: table2(src.eval_dir),
+)
+register(
+    "table3",
+    "the ablation (w/o Adapter, w/o hindsight), SR and GC, paper's Table 3; --seeds pools seeds",
+    tuple(ABLATIONS),
+    lambda src: table3(src.eval_dirs),
+)
+register(
+    "table4",
+    "average sub-goal length per task type, expert and as planned (paper's Table 4)",
+    tuple(ABLATIONS),
+    lambda src: table4(src.expert(), src.eval_dir, planners=tuple(ABLATIONS)),
+)
+register(
+    "table5",
+    "SR per task type on valid_seen for the three ablation variants (paper's Table 5)",
+    tuple(ABLATIONS),
+    lambda src: table5(src.eval_dir),
+)
+register(
+    "failures",
+    "episodes per failure category, per planner and split",
+    (),
+    lambda src: failures(src.eval_dir),
+)
+register(
+    "adapter",
+    "the Adapter's accuracy per PDDL key, first and last planning step",
+    (),
+    lambda src: adapter(src.eval_dir),
+)
