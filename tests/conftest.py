@@ -127,3 +127,16 @@ def made_through_the_cli(alfred_root: Path, cache_dir: Path, root: Path) -> list
         result = CliRunner().invoke(app, [command, *common])
         assert result.exit_code == 0, result.output
     return common
+
+
+def episode_record(goal: tuple[int, int] | None = (0, 1), **fields):
+    """A whole episode record (hplan.records.EpisodeRecord) with made-up ids; `goal`: (satisfied, total)."""
+    from hplan.env import GoalScore
+    from hplan.records import EpisodeRecord
+
+    ids = {"episode_id": "valid_seen/pick_and_place_simple-x/trial_T0/0", "split": "valid_seen", "task": "x",
+           "trial_id": "trial_T0", "repeat_idx": 0, "scene": "FloorPlan1",
+           "task_type": "pick_and_place_simple"}  # fmt: skip
+    return EpisodeRecord(
+        **{**ids, "planner": "hindsight", "goal": GoalScore(*goal) if goal else None, "end_reason": "stop", **fields}
+    )

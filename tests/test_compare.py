@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import episode_record
 from typer.testing import CliRunner
 
 from hplan.cli import app
@@ -15,19 +16,17 @@ from hplan.intervals import mcnemar
 TYPES = ("pick_and_place_simple", "look_at_obj_in_light")
 
 
-def episode(i: int, success: bool, **extra) -> dict:
+def episode(i: int, success: bool) -> dict:
     trial = f"trial_T{i // 2}"  # two annotations per trial, trials of two task types in turn
     task_type = TYPES[(i // 2) % 2]
-    return {
-        "kind": "episode",
-        "episode_id": f"valid_seen/{task_type}-x/{trial}/{i % 2}",
-        "trial_id": trial,
-        "task_type": task_type,
-        "goal": {"satisfied": int(success), "total": 1, "success": success},
-        "expert_len": 40,
-        "low_steps": 60,
-        **extra,
-    }
+    return episode_record(
+        episode_id=f"valid_seen/{task_type}-x/{trial}/{i % 2}",
+        trial_id=trial,
+        task_type=task_type,
+        goal=(int(success), 1),
+        expert_len=40,
+        low_steps=60,
+    ).to_dict()
 
 
 def write_run(folder: Path, planner: str, records: list[dict]) -> Path:

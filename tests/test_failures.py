@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import pytest
+from conftest import episode_record
 
 from hplan.alfred.pddl import PddlArgs
 from hplan.failures import CATEGORIES, adapter_accuracy, category, counts
+from hplan.records import ParseFailure, PlanningStep
 
 SIMPLE = {"object_target": "Vase", "parent_target": "CoffeeTable", "toggle_target": "", "mrecep_target": "",
           "object_sliced": False}  # fmt: skip
@@ -15,19 +17,20 @@ LOOK = {**SIMPLE, "object_target": "RemoteControl", "parent_target": "", "toggle
 TWO = {**SIMPLE, "object_target": "Spoon", "parent_target": "CounterTop"}
 
 
-def step(choice: str, ok: bool = True, cause: str | None = None, adapter: dict | None = None) -> dict:
-    return {"choice": choice, "success": ok, "cause": cause or ("ok" if ok else "blocked"), "adapter": adapter}
+def step(choice: str, ok: bool = True, cause: str | None = None, adapter: PddlArgs | None = None) -> PlanningStep:
+    why = {"adapter": adapter, "search": []} if adapter else {}
+    return PlanningStep(choice=choice, success=ok, feedback="", cause=cause or ("ok" if ok else "blocked"), steps=0,
+                        **why)  # fmt: skip
 
 
-def episode(*steps: dict, end: str = "stop", success: bool = False, **extra) -> dict:
-    return {
-        "episode_id": "valid_seen/x/trial_T1/0",
-        "planning": list(steps),
-        "goal": {"satisfied": 1 if success else 0, "total": 1, "success": success},
-        "end_reason": end,
-        "parse_failures": [],
-        **extra,
-    }
+def episode(*steps: PlanningStep, end: str = "stop", success: bool = False, parse_failures=(), **extra):
+    return episode_record(
+        **{"episode_id": "valid_seen/x/trial_T1/0", **extra},
+        planning=list(steps),
+        goal=(int(success), 1),
+        end_reason=end,
+        parse_failures=[ParseFailure(**f) for f in parse_failures],
+    )
 
 
 PICK_VASE = step("PickupObject : Vase")
@@ -35,7 +38,7 @@ STOP = step("Stop : NIL")
 
 CASES = {
     "success": ("pick_and_place_simple", SIMPLE, episode(PICK_VASE, step("PutObject : CoffeeTable"), success=True)),
-    "errored": ("pick_and_place_simple", SIMPLE, {"episode_id": "e", "errored": True, "error": "rate limit"}),
+    "errored": ("pick_and_place_simple", SIMPLE, episode_record(errored=True, error="rate limit", goal=None)),
     "unparsable_replies": (
         "pick_and_place_simple",
         SIMPLE,
@@ -143,12 +146,12 @@ def test_counts_list_every_category_in_order():
 
 def test_adapter_accuracy_per_key_at_the_first_and_last_planning_step():
     truth = PddlArgs(object_target="Vase", parent_target="CoffeeTable")
-    wrong = PddlArgs(object_target="Bowl", parent_target="CoffeeTable").as_dict()
-    right = truth.as_dict()
+    wrong = PddlArgs(object_target="Bowl", parent_target="CoffeeTable")
+    right = truth
     records = [
-        {**episode(step("PickupObject : Bowl", adapter=wrong), step("Stop : NIL", adapter=right)), "episode_id": "a"},
-        {**episode(step("PickupObject : Vase", adapter=right), step("Stop : NIL", adapter=right)), "episode_id": "b"},
-        {**episode(step("PickupObject : Vase")), "episode_id": "c"},  # no Adapter: left out
+        episode(step("PickupObject : Bowl", adapter=wrong), step("Stop : NIL", adapter=right), episode_id="a"),
+        episode(step("PickupObject : Vase", adapter=right), step("Stop : NIL", adapter=right), episode_id="b"),
+        episode(step("PickupObject : Vase"), episode_id="c"),  # no Adapter: left out
     ]
     out = adapter_accuracy(records, {"a": truth, "b": truth, "c": truth})
     assert out["episodes"] == 2

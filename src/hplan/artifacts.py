@@ -31,6 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 from hplan import __version__
 from hplan.config import PROJECT_ROOT, config_hash
 from hplan.errors import UsageError
+from hplan.records import Header, check_version
 
 
 def git_commit() -> str:
@@ -49,36 +50,77 @@ def git_commit() -> str:
     return out.stdout.strip() or "unknown"
 
 
+def git_dirty() -> bool | None:
+    """Whether the project's git tree has uncommitted changes (None outside a git checkout)."""
+    if PROJECT_ROOT is None:
+        return None
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(PROJECT_ROOT), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip()) if out.returncode == 0 else None
+
+
 def header(stage: str, cfg: DictConfig, **extra: Any) -> dict[str, Any]:
-    """The first record of every JSONL artifact: what made it, so runs with other configs never mix."""
-    return {
-        "kind": "header",
-        "stage": stage,
-        "config_hash": config_hash(cfg),
-        "git_commit": git_commit(),
-        "hplan_version": __version__,
-        **extra,
-    }
+    """The first record of every JSONL artifact (hplan.records.Header): what made it, so runs with other
+    configs never mix."""
+    return Header(
+        stage=stage, config_hash=config_hash(cfg), git_commit=git_commit(), hplan_version=__version__, **extra
+    ).to_dict()
 
 
 def dumps(record: dict[str, Any]) -> str:
     return json.dumps(record, sort_keys=True, ensure_ascii=False, allow_nan=False)
 
 
-def _write_whole(path: Path, data: bytes) -> None:
-    """Replace `path` with `data` atomically: a crash leaves the old file or the new one, never a mix."""
+def _umask() -> int:
+    """The process's umask (read by setting it: a file another thread makes meanwhile is private, not open)."""
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Replace `path` with `data` atomically: a crash leaves the old file or the new one, never a mix, and
+    never a stray temporary file. The file is readable as any new file is (0o666 less the umask: 0644 for
+    the usual 022), not mkstemp's owner-only 0600."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+            os.fchmod(f.fileno(), 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def write_json(path: Path, payload: Any) -> None:
     """Replace `path` atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    _write_whole(path, (json.dumps(payload, indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
+    write_atomic(path, json.dumps(payload, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def read_json(path: Path, make: str) -> dict[str, Any]:
+    """A JSON summary (metrics.json, manifest.json); a missing, damaged or newer-schema one is refused, naming
+    the command (`make`) that writes it."""
+    try:
+        payload = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise UsageError(f"{path} is missing: run `{make}` first") from None
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"{path} cannot be read as JSON ({exc}): run `{make}` again") from None
+    if not isinstance(payload, dict):
+        raise UsageError(f"{path} is not an hplan summary (not a JSON object): run `{make}` again")
+    check_version(payload, path)
+    return payload
 
 
 def write_jsonl(path: Path, records: list[dict[str, Any]], key: str = "episode_id") -> None:
@@ -135,6 +177,8 @@ def read_jsonl(path: Path, make: str | None = None) -> list[dict[str, Any]]:
     records, _, tail = _scan(path)
     if (last := _record(tail)) is not None:
         records.append(last)  # whole, only its newline is missing
+    for record in records:
+        check_version(record, path)
     head = records[0] if records else {}
     command = make or (f"hplan {head['stage']}" if "stage" in head else "the stage that writes it")
     if head.get("kind") != "header":
@@ -174,7 +218,7 @@ def repair_jsonl(path: Path) -> tuple[int, list[int], Path | None]:
             break
         aside = path.with_name(f"{path.name}.damaged{n}")
     shutil.copy2(path, aside)
-    _write_whole(path, b"".join(line + b"\n" for line in good))
+    write_atomic(path, b"".join(line + b"\n" for line in good))
     return len(good) - 1, dropped, aside
 
 
@@ -186,6 +230,7 @@ def run_folder(final: Path, cfg: DictConfig, overwrite: bool = False):
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.tmp"))
+        tmp.chmod(0o777 & ~_umask())  # a run folder as any new folder (0755 for umask 022), not mkdtemp's 0700
     except OSError as exc:
         raise UsageError(f"cannot write under {final.parent} ({exc.strerror}): choose a writable runs_dir") from None
     try:
@@ -262,8 +307,10 @@ class JsonlLog:
             warnings.warn(f"{self.path}: dropped a torn last line (the run was stopped mid-write)", stacklevel=3)
             os.truncate(self.path, end)
         if not records:  # new, or stopped before its header was written
-            _write_whole(self.path, (dumps(head) + "\n").encode())
+            write_atomic(self.path, dumps(head) + "\n")
             return []
+        for record in records:
+            check_version(record, self.path)
         old = records[0]
         if old.get("kind") != "header":
             raise UsageError(f"{self.path} is not an hplan artifact (no header): choose another path or move it aside")
@@ -274,7 +321,7 @@ class JsonlLog:
             )
         counted = _counted(old, head["expected"], head["key"])
         if counted != old:
-            _write_whole(self.path, "".join(dumps(r) + "\n" for r in [counted, *records[1:]]).encode())
+            write_atomic(self.path, "".join(dumps(r) + "\n" for r in [counted, *records[1:]]))
         return records[1:]
 
     def append(self, *records: dict[str, Any]) -> None:

@@ -7,53 +7,42 @@ has no outcome there and is left out of the pairs (and counted)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
+import pandas as pd
 from rich.table import Table
 
-from hplan.artifacts import read_jsonl
+from hplan import results
 from hplan.errors import UsageError
 from hplan.intervals import PAIRED_METHOD, Paired, compare_records
-from hplan.stages.pipeline import latest
+from hplan.records import Header
 
 
 @dataclass(frozen=True)
 class RunRecords:
-    """A run folder's episode records (the last of each episode) and its header."""
+    """A run folder's episodes (hplan.results.load: the last record of each) and its header."""
 
     folder: Path
-    head: dict[str, Any]
-    records: list[dict[str, Any]]
+    head: Header
+    records: pd.DataFrame
 
     @property
     def label(self) -> str:
-        return f"{self.folder} ({self.head.get('planner', '?')} on {self.head.get('split', '?')})"
+        return f"{self.folder} ({self.head.planner or '?'} on {self.head.split or '?'})"
 
 
 def load(folder: Path) -> RunRecords:
-    """The records of a finished run folder; anything else is refused with what to name instead."""
-    path = Path(folder) / "episodes.jsonl"
-    if not path.is_file():
-        raise UsageError(
-            f"{folder} is not a run folder (it has no episodes.jsonl): name a folder `hplan eval` wrote, "
-            "e.g. runs/eval/offline/seed0/hindsight-valid_seen"
-        )
-    rows = read_jsonl(path, "hplan eval")
-    if rows[0].get("stage") != "eval":
-        raise UsageError(f"{path} holds the {rows[0].get('stage')} stage, not an eval: name an eval run folder")
-    return RunRecords(Path(folder), rows[0], list(latest(rows[1:]).values()))
+    """The episodes of a finished run folder; anything else is refused with what to name instead."""
+    head, _ = results.episode_records(folder)
+    return RunRecords(Path(folder), head, results.load(folder))
 
 
-def both_completed(
-    a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]
-) -> tuple[list[Mapping[str, Any]], list[Mapping[str, Any]]]:
-    """The records of the episodes both runs completed (not errored), in A's order, A's and B's."""
-    by_b = {r["episode_id"]: r for r in b if not r.get("errored")}
-    common = [r for r in a if not r.get("errored") and r["episode_id"] in by_b]
-    return common, [by_b[r["episode_id"]] for r in common]
+def both_completed(a: pd.DataFrame, b: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The episodes both runs completed (not errored), in A's order, A's rows and B's."""
+    done_b = b[~b["errored"]].set_index("episode_id", drop=False)
+    common = a[~a["errored"] & a["episode_id"].isin(done_b.index)].reset_index(drop=True)
+    return common, done_b.loc[common["episode_id"]].reset_index(drop=True)
 
 
 @dataclass(frozen=True)
@@ -68,7 +57,7 @@ class Comparison:
 
 def compare(a: RunRecords, b: RunRecords, intersect: bool = False) -> Comparison:
     """A against B on their common episodes; different episode sets are refused unless `intersect`."""
-    ids_a, ids_b = {r["episode_id"] for r in a.records}, {r["episode_id"] for r in b.records}
+    ids_a, ids_b = set(a.records["episode_id"]), set(b.records["episode_id"])
     only_a, only_b = ids_a - ids_b, ids_b - ids_a
     if (only_a or only_b) and not intersect:
         example = sorted(only_a or only_b)[0]
@@ -78,7 +67,7 @@ def compare(a: RunRecords, b: RunRecords, intersect: bool = False) -> Comparison
             f"{len(ids_a & ids_b)} they share"
         )
     pairs_a, pairs_b = both_completed(a.records, b.records)
-    if not pairs_a:
+    if pairs_a.empty:
         raise UsageError(f"{a.folder} and {b.folder} have no completed episode in common: compare runs of one split")
     results = compare_records(pairs_a, pairs_b)
     return Comparison(a, b, results, len(only_a), len(only_b), len(ids_a & ids_b) - len(pairs_a))

@@ -45,6 +45,7 @@ from typing import Any
 from hplan.alfred.goals import targets
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.vocab import KNIVES
+from hplan.records import EpisodeRecord
 
 CATEGORIES: dict[str, str] = {
     "success": "every goal condition holds",
@@ -92,21 +93,21 @@ class Trace:
     not_found: set[str] = field(default_factory=set)
 
 
-def trace(record: Mapping[str, Any], task_type: str, pddl: Mapping[str, Any]) -> Trace:
+def trace(record: EpisodeRecord, task_type: str, pddl: Mapping[str, Any]) -> Trace:
     """Replay the record's sub-goals on a symbolic hand: what was picked, placed, sliced, changed, switched on."""
     obj = str(pddl["object_target"])
     change = STATE_CHANGE.get(task_type)
     out = Trace()
     held: str | None = None
     where: str | None = None  # the receptacle type the task's object was last put into
-    for step in record.get("planning", []):
-        action, _, target = str(step["choice"]).partition(" : ")
+    for step in record.planning:
+        action, _, target = step.choice.partition(" : ")
         if action == "PickupObject":
             out.tried_pick.append(target)
         elif action == "PutObject" and held is not None:
             out.tried_put.append((held, target))
-        if not step["success"]:
-            if step.get("cause") == "not_found":
+        if not step.success:
+            if step.cause == "not_found":
                 out.not_found.add(target)
             continue
         out.acted_on.add(target)
@@ -129,13 +130,13 @@ def trace(record: Mapping[str, Any], task_type: str, pddl: Mapping[str, Any]) ->
     return out
 
 
-def category(record: Mapping[str, Any], task_type: str, pddl: Mapping[str, Any]) -> str:
+def category(record: EpisodeRecord, task_type: str, pddl: Mapping[str, Any]) -> str:
     """The failure category of one episode record (module docstring: the rules, first match wins)."""
-    if record.get("errored"):
+    if record.errored or record.goal is None:
         return "errored"
-    if record["goal"]["success"]:
+    if record.goal.success:
         return "success"
-    if any(f.get("role") in PROPOSING_ROLES for f in record.get("parse_failures", [])):
+    if any(f.role in PROPOSING_ROLES for f in record.parse_failures):
         return "unparsable_replies"
     names = targets(dict(pddl))
     obj, parent, mrecep = str(pddl["object_target"]), names["parent"], names["mrecep"]
@@ -167,9 +168,9 @@ def category(record: Mapping[str, Any], task_type: str, pddl: Mapping[str, Any])
     return _ending(record)
 
 
-def _ending(record: Mapping[str, Any]) -> str:
+def _ending(record: EpisodeRecord) -> str:
     """A failure the trace does not explain, named by how the episode ended."""
-    return ENDINGS.get(str(record.get("end_reason")), "stopped_early")
+    return ENDINGS.get(record.end_reason, "stopped_early")
 
 
 def counts(categories: Sequence[str]) -> dict[str, int]:
@@ -178,14 +179,14 @@ def counts(categories: Sequence[str]) -> dict[str, int]:
     return {c: seen.get(c, 0) for c in CATEGORIES}
 
 
-def adapter_accuracy(records: Sequence[Mapping[str, Any]], truth: Mapping[str, PddlArgs]) -> dict[str, Any] | None:
+def adapter_accuracy(records: Sequence[EpisodeRecord], truth: Mapping[str, PddlArgs]) -> dict[str, Any] | None:
     """The share of episodes whose Adapter got each PDDL key right at the first and at the last planning
     step (and every key at once: "all"); None for a planner without an Adapter."""
     pairs = []
     for r in records:
-        predictions = [s["adapter"] for s in r.get("planning", []) if s.get("adapter")]
+        predictions = [s.adapter.as_dict() for s in r.planning if s.adapter]
         if predictions:
-            pairs.append((predictions[0], predictions[-1], truth[r["episode_id"]].as_dict()))
+            pairs.append((predictions[0], predictions[-1], truth[r.episode_id].as_dict()))
     if not pairs:
         return None
     out: dict[str, Any] = {"episodes": len(pairs)}

@@ -16,12 +16,13 @@ binomial test on the discordant pairs)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from math import comb
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 RESAMPLES = 10_000
 SEED = 0
@@ -51,19 +52,19 @@ class Outcomes:
     path_weight: np.ndarray  # min(1, L / t)
 
     @classmethod
-    def of(cls, records: Sequence[Mapping[str, Any]]) -> Outcomes:
-        """From episode records (errored ones are left out: they are no task outcome)."""
-        rs = [r for r in records if not r.get("errored")]
-        expert = np.array([r["expert_len"] for r in rs], dtype=float)
-        steps = np.array([max(r["low_steps"], 1) for r in rs], dtype=float)
+    def of(cls, episodes: pd.DataFrame) -> Outcomes:
+        """From a frame of episodes (hplan.results' columns); errored ones are left out: no task outcome."""
+        rs = episodes[~episodes["errored"]]
+        expert = rs["expert_len"].to_numpy(dtype=float)
+        steps = np.maximum(rs["low_steps"].to_numpy(dtype=float), 1)
         return cls(
-            trial=np.array([r["trial_id"] for r in rs], dtype=str),
-            task_type=np.array([r["task_type"] for r in rs], dtype=str),
-            success=np.array([bool(r["goal"]["success"]) for r in rs], dtype=float),
-            satisfied=np.array([r["goal"]["satisfied"] for r in rs], dtype=float),
-            total=np.array([r["goal"]["total"] for r in rs], dtype=float),
+            trial=rs["trial_id"].to_numpy(dtype=str),
+            task_type=rs["task_type"].to_numpy(dtype=str),
+            success=rs["success"].to_numpy(dtype=float),
+            satisfied=rs["gc_satisfied"].to_numpy(dtype=float),
+            total=rs["gc_total"].to_numpy(dtype=float),
             weight=expert,
-            path_weight=np.minimum(1.0, expert / steps) if rs else expert,
+            path_weight=np.minimum(1.0, expert / steps) if len(rs) else expert,
         )
 
     def __len__(self) -> int:
@@ -143,9 +144,9 @@ def metric_intervals(outcomes: Outcomes) -> dict[str, list[float] | None]:
     return _by_group(outcomes)["all"]
 
 
-def intervals(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def intervals(episodes: pd.DataFrame) -> dict[str, Any]:
     """metrics.json's `ci` block: the method, then each metric's interval overall and per task type."""
-    found = _by_group(Outcomes.of(records))
+    found = _by_group(Outcomes.of(episodes))
     return {
         "method": METHOD,
         "level": LEVEL,
@@ -234,6 +235,7 @@ def compare_outcomes(a: Outcomes, b: Outcomes, by_type: bool = True) -> dict[str
     return out
 
 
-def compare_records(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, Paired]:
-    """Paired results overall ("all") and per task type, for records already aligned (same episodes, order)."""
+def compare_records(a: pd.DataFrame, b: pd.DataFrame) -> dict[str, Paired]:
+    """Paired results overall ("all") and per task type, for episode frames already aligned (same episodes,
+    same order)."""
     return compare_outcomes(Outcomes.of(a), Outcomes.of(b))

@@ -2,13 +2,12 @@
 
 A sample is what an in-context example needs: the instruction, the task renamed from its PDDL arguments,
 the arguments, the objects seen while the expert did it, and the expert's interaction rollout with the
-executor's feedback. Samples are plain JSON records so that stages talk through files.
+executor's feedback. Samples are `hplan.records.PoolSample`s, written as JSON so that stages talk through files.
 """
 
 from __future__ import annotations
 
 import random
-from typing import Any
 
 from hplan.alfred.dataset import Episode
 from hplan.alfred.pddl import PddlArgs
@@ -17,6 +16,7 @@ from hplan.alfred.vocab import TASK_TYPES
 from hplan.config import check_at_most
 from hplan.env import Environment, run_subgoals
 from hplan.planner.prompt import Sample, Step
+from hplan.records import CriticSample, HindsightSample, PoolSample, SampleStep
 
 
 def choose(episodes: list[Episode], per_type: int, seed: int) -> list[Episode]:
@@ -36,33 +36,30 @@ def choose(episodes: list[Episode], per_type: int, seed: int) -> list[Episode]:
     return chosen
 
 
-def sample_record(episode: Episode, env: Environment) -> dict[str, Any]:
+def sample_record(episode: Episode, env: Environment) -> PoolSample:
     """The ground-truth sample of an episode: the expert's rollout run through the environment."""
     world = env.start(episode)
     feedback = run_subgoals(world, list(episode.trial.expert))
-    steps = [{"subgoal": str(g), "feedback": f.message} for g, f in zip(episode.trial.expert, feedback, strict=False)]
+    steps = [SampleStep(str(g), f.message) for g, f in zip(episode.trial.expert, feedback, strict=False)]
     pddl = PddlArgs.of_trial(episode.trial)
-    return {
-        "kind": "sample",
-        "source": "gt",
+    return PoolSample(
         **episode.ids(),
-        "task_desc": episode.task_desc,
-        "high_descs": list(episode.high_descs),
-        "task_renamed": pddl.task_text(),
-        "pddl": pddl.as_dict(),
-        "seen": list(world.seen()),
-        "steps": steps,
-    }
-
-
-def as_sample(record: dict[str, Any], renamed: bool = False) -> Sample:
-    """A pool record as an in-context example (hindsight samples use the renamed task)."""
-    steps = tuple(Step(Subgoal.parse(s["subgoal"]), s["feedback"]) for s in record["steps"])
-    return Sample(
-        task=record["task_renamed"] if renamed else record["task_desc"],
-        seen=tuple(record["seen"]),
-        pddl=PddlArgs(**record["pddl"]),
+        task_desc=episode.task_desc,
+        high_descs=list(episode.high_descs),
+        task_renamed=pddl.task_text(),
+        pddl=pddl,
+        seen=list(world.seen()),
         steps=steps,
-        critic=record.get("critic", ""),
-        instructions=tuple(record.get("high_descs", ())),
+    )
+
+
+def as_sample(record: PoolSample | HindsightSample, renamed: bool = False) -> Sample:
+    """A pool record as an in-context example (hindsight samples use the renamed task)."""
+    return Sample(
+        task=record.task_renamed if renamed else record.task_desc,
+        seen=tuple(record.seen),
+        pddl=record.pddl,
+        steps=tuple(Step(Subgoal.parse(s.subgoal), s.feedback) for s in record.steps),
+        critic=record.critic if isinstance(record, CriticSample) else "",
+        instructions=tuple(record.high_descs) if isinstance(record, PoolSample) else (),
     )

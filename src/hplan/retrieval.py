@@ -22,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import importlib.util
+import io
 import json
 import os
 import re
@@ -37,6 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from hplan.artifacts import write_atomic
 from hplan.errors import UsageError
 
 PACKAGED_MODEL = "all-MiniLM-L6-v2"
@@ -164,20 +166,15 @@ def cached_embeddings(encoder: Encoder, texts: Sequence[str], path: str | Path) 
     vectors = encoder.encode(texts)
     path.parent.mkdir(parents=True, exist_ok=True)
     stamp.unlink(missing_ok=True)  # the old stamp must never vouch for the new file
-    _write_atomic(path, lambda f: np.save(f, vectors))
-    _write_atomic(stamp, lambda f: f.write(digest.encode()))
+    array = io.BytesIO()
+    np.save(array, vectors)
+    write_atomic(path, array.getvalue())
+    write_atomic(stamp, digest)
     return vectors
 
 
 def _digest(model: str, texts: Sequence[str]) -> str:
     return hashlib.sha256(json.dumps([model, EMBEDDING_FORMAT, list(texts)], ensure_ascii=False).encode()).hexdigest()
-
-
-def _write_atomic(path: Path, write: Any) -> None:
-    """Write `path` through a temporary file renamed into place (readers see the old or the new file)."""
-    with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", delete=False) as f:
-        write(f)
-    os.replace(f.name, path)
 
 
 class Retriever:

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -32,10 +30,12 @@ import pandas as pd
 import yaml
 
 from hplan import intervals as iv
+from hplan import results
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.stats import PAPER_TABLE4
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.compare import both_completed, load
+from hplan.artifacts import write_atomic
+from hplan.compare import both_completed
 from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
 
@@ -140,9 +140,10 @@ class Run:
         return bool(self.planner.get("step_instructions"))
 
     @cached_property
-    def records(self) -> list[dict[str, Any]] | None:
-        """The run's episode records (episodes.jsonl beside metrics.json), for paired tests; None without."""
-        return load(self.path.parent).records if self.path.with_name("episodes.jsonl").is_file() else None
+    def records(self) -> pd.DataFrame | None:
+        """The run's episodes (hplan.results.load of episodes.jsonl beside metrics.json), for paired tests;
+        None without."""
+        return results.load(self.path.parent) if self.path.with_name("episodes.jsonl").is_file() else None
 
     def figures(self, task_type: str | None = None) -> dict[str, Any]:
         """metrics.json's figures overall, or of one task type ({} where it has none)."""
@@ -323,7 +324,7 @@ def _ours(runs: Mapping[str, Run], splits: Sequence[str]) -> dict[str, float]:
     return row
 
 
-def _pooled(runs: Sequence[Run]) -> list[dict[str, Any]]:
+def _pooled(runs: Sequence[Run]) -> pd.DataFrame:
     """The episode records of runs of one variant over several pool seeds as one run: each episode id is
     prefixed with its seed's place, so two variants pair seed by seed; the trial stays the cluster."""
     pooled = []
@@ -332,8 +333,8 @@ def _pooled(runs: Sequence[Run]) -> list[dict[str, Any]]:
             raise UsageError(
                 f"{run.path.parent} has no episodes.jsonl, which pooling seeds needs: run its `hplan eval` again"
             )
-        pooled += [{**r, "episode_id": f"{i}:{r['episode_id']}"} for r in run.records]
-    return pooled
+        pooled.append(run.records.assign(episode_id=f"{i}:" + run.records["episode_id"]))
+    return pd.concat(pooled, ignore_index=True)
 
 
 def _paired(runs: Sequence[Run], bases: Sequence[Run]) -> dict[str, iv.Paired] | None:
@@ -342,7 +343,7 @@ def _paired(runs: Sequence[Run], bases: Sequence[Run]) -> dict[str, iv.Paired] |
     if any(r.records is None for r in (*runs, *bases)):
         return None
     a, b = both_completed(_pooled(runs), _pooled(bases))
-    return iv.compare_records(a, b) if a else None
+    return iv.compare_records(a, b) if len(a) else None
 
 
 def _delta(paired: iv.Paired | None, label: str, fallback: float | None = None) -> dict[str, float]:
@@ -799,17 +800,6 @@ def to_latex(df: pd.DataFrame, header: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_table(name: str, df: pd.DataFrame, header: Provenance | str, out_dir: Path | str) -> list[Path]:
     """Write `<out_dir>/<name>.md`, `.csv` and `.tex`, each atomically (a temp file beside it, then os.replace)."""
     if not name or "/" in name or name.startswith("."):
@@ -823,7 +813,7 @@ def write_table(name: str, df: pd.DataFrame, header: Provenance | str, out_dir: 
     paths = []
     for ext, render in ((".md", to_markdown), (".csv", to_csv), (".tex", to_latex)):
         path = out / f"{name}{ext}"
-        _write_atomic(path, render(df, lines))
+        write_atomic(path, render(df, lines))
         paths.append(path)
     return paths
 

@@ -19,6 +19,7 @@ from hplan.env import Environment, EpisodeEnv
 from hplan.llm.client import LLM, Calls, Meter
 from hplan.planner.examples import Library
 from hplan.planner.prompt import Step
+from hplan.records import EpisodeRecord, ParseFailure, PlanningStep, Usage
 from hplan.retrieval import LegalSpaceMapper
 
 
@@ -40,19 +41,20 @@ class Rollout:
 
     env: EpisodeEnv
     history: tuple[Step, ...] = ()
-    records: list[dict[str, Any]] = field(default_factory=list)
+    records: list[PlanningStep] = field(default_factory=list)
 
-    def execute(self, action: Subgoal, info: dict[str, Any]) -> Step:
+    def execute(self, action: Subgoal, **why: Any) -> Step:
+        """Execute `action`; its planning step records `why` (PlanningStep's planner fields) and the outcome."""
         feedback = self.env.step(action)
         self.records.append(
-            {
-                **info,
-                "choice": str(action),
-                "success": feedback.success,
-                "feedback": feedback.message,
-                "cause": feedback.cause,
-                "steps": feedback.steps,
-            }
+            PlanningStep(
+                choice=str(action),
+                success=feedback.success,
+                feedback=feedback.message,
+                cause=feedback.cause,
+                steps=feedback.steps,
+                **why,
+            )
         )
         self.history = (*self.history, Step(action, feedback.message))
         return self.history[-1]
@@ -74,24 +76,23 @@ class Planner(abc.ABC):
         """Plan and execute `episode` through `rollout`; the LLM calls made (None: no LLM)."""
 
 
-async def run_episode(planner: Planner, episode: Episode, env: Environment, ctx: Context) -> dict[str, Any]:
+async def run_episode(planner: Planner, episode: Episode, env: Environment, ctx: Context) -> EpisodeRecord:
     """Plan and execute one episode; its record for episodes.jsonl."""
     rollout = Rollout(env.start(episode))
     calls = await planner.run(episode, rollout, ctx)
-    return {
-        "kind": "episode",
+    return EpisodeRecord(
         **episode.ids(),
-        "planner": planner.name,
-        "planning": rollout.records,
-        "executed": [str(st.subgoal) for st in rollout.history],
-        "goal": rollout.env.score().as_dict(),
-        "low_steps": rollout.env.low_steps,
-        "failed_actions": rollout.env.fails,
-        "end_reason": rollout.env.end_reason or "planning_cap",
-        "expert_len": episode.trial.low_len,
-        "llm": (calls.meter if calls else Meter()).as_dict(),
-        "parse_failures": calls.parse_failures if calls else [],
-    }
+        planner=planner.name,
+        planning=rollout.records,
+        executed=[str(st.subgoal) for st in rollout.history],
+        goal=rollout.env.score(),
+        low_steps=rollout.env.low_steps,
+        failed_actions=rollout.env.fails,
+        end_reason=rollout.env.end_reason or "planning_cap",
+        expert_len=episode.trial.low_len,
+        llm=Usage(**(calls.meter if calls else Meter()).as_dict()),
+        parse_failures=[ParseFailure(**f) for f in calls.parse_failures] if calls else [],
+    )
 
 
 def legal(mapper: LegalSpaceMapper | None, g: Subgoal, seen: tuple[str, ...]) -> Subgoal:

@@ -21,6 +21,7 @@ from hplan.config import AT_LEAST_ONE, check_field
 from hplan.llm.client import Calls
 from hplan.planner.base import Context, Planner, Rollout, legal
 from hplan.planner.prompt import Prompt, Sample, Step, parse_actions, parse_feedback, parse_pddl, parse_value
+from hplan.records import Candidate
 
 
 def state_text(steps: tuple[Step, ...]) -> str:
@@ -92,7 +93,7 @@ class HindsightPlanner(Planner):
             seen = rollout.env.seen()
             pddl = await prompts.adapt(seen)
             action, trace = await prompts.search(pddl, seen, rollout.history)
-            rollout.execute(action, {"adapter": pddl.as_dict() if pddl else None, "search": trace})
+            rollout.execute(action, adapter=pddl, search=trace)
             if rollout.env.done:
                 break
         return prompts.calls
@@ -154,12 +155,12 @@ class EpisodePrompts:
 
     async def search(
         self, pddl: PddlArgs | None, seen: tuple[str, ...], history: tuple[Step, ...]
-    ) -> tuple[Subgoal, list]:
+    ) -> tuple[Subgoal, list[list[Candidate]]]:
         """Beam search over imagined rollouts; the first action of the best. At each depth the proposals of
         every beam go out together, then the generator's and the critic's calls of all their children
         (the backend bounds the concurrency); results and their order are those of a sequential search."""
         beam = [Node(history, None, 0.0)]
-        trace = []
+        trace: list[list[Candidate]] = []
         generator = self.planner.generator
         for _ in range(self.planner.depth):
             growing = [node for node in beam if not node.ended]
@@ -181,9 +182,7 @@ class EpisodePrompts:
             if not nodes:
                 break
             ranked = sorted(nodes, key=lambda n: -n.value)  # stable: earlier proposals win ties
-            trace.append(
-                [{"rollout": [str(s.subgoal) for s in n.steps[len(history) :]], "value": n.value} for n in ranked]
-            )
+            trace.append([Candidate([str(s.subgoal) for s in n.steps[len(history) :]], n.value) for n in ranked])
             beam = ranked[: self.planner.breadth]
         best = beam[0].first if beam and beam[0].first else STOP
         return best, trace

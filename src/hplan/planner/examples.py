@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 from hplan.planner.prompt import Sample, critic_text
 from hplan.pool import as_sample
+from hplan.records import ActorSample, CriticSample, HindsightSample, PoolSample
 from hplan.retrieval import Encoder, Retriever
 
 
@@ -57,25 +57,25 @@ class Library:
     hind_critic: Shelf
 
 
-def build_library(gt: list[dict[str, Any]], hind: list[dict[str, Any]], encoder: Encoder, cache_dir: Path) -> Library:
+def build_library(gt: list[PoolSample], hind: list[HindsightSample], encoder: Encoder, cache_dir: Path) -> Library:
     """Shelves from pool records (gt: `hplan pool`'s samples; hind: `hplan relabel`'s)."""
     gt_samples = [as_sample(r) for r in gt]
-    gt_trials = [r["task"] for r in gt]
-    critics = [(c, r["task"]) for r, s in zip(gt, gt_samples, strict=True) for c in gt_critic_samples(s)]
-    hind_actors = [r for r in hind if r["kind"] == "hindsight"]
-    hind_critics = [r for r in hind if r["kind"] == "critic"]
+    gt_trials = [r.task for r in gt]
+    critics = [(c, r.task) for r, s in zip(gt, gt_samples, strict=True) for c in gt_critic_samples(s)]
+    hind_actors = [r for r in hind if isinstance(r, ActorSample)]
+    hind_critics = [r for r in hind if isinstance(r, CriticSample)]
     return Library(
         gt=shelf(gt_samples, gt_trials, encoder, cache_dir / "emb-gt.npy"),
         gt_critic=shelf([c for c, _ in critics], [t for _, t in critics], encoder, cache_dir / "emb-gt-critic.npy"),
         hind_actor=shelf(
             [as_sample(r, renamed=True) for r in hind_actors],
-            [r["task"] for r in hind_actors],
+            [r.task for r in hind_actors],
             encoder,
             cache_dir / "emb-hind-actor.npy",
         ),
         hind_critic=shelf(
             [as_sample(r, renamed=True) for r in hind_critics],
-            [r["task"] for r in hind_critics],
+            [r.task for r in hind_critics],
             encoder,
             cache_dir / "emb-hind-critic.npy",
         ),

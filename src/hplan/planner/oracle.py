@@ -18,4 +18,4 @@ class OraclePlanner(Planner):
         for g in episode.trial.expert:
             if rollout.env.done:
                 break
-            rollout.execute(g.typed(), {})
+            rollout.execute(g.typed())

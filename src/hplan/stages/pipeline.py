@@ -10,10 +10,10 @@ artifact of the same config where it stopped and refuses one of another config.
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from hplan.alfred.dataset import Episode, config_episodes
 from hplan.alfred.metrics import EpisodeScore, summarize
-from hplan.artifacts import JsonlLog, header, read_jsonl, run_folder, write_json, write_jsonl
+from hplan.artifacts import (
+    JsonlLog,
+    git_commit,
+    git_dirty,
+    header,
+    read_json,
+    read_jsonl,
+    run_folder,
+    write_json,
+    write_jsonl,
+)
 from hplan.config import build, check_at_most
 from hplan.env import Environment
 from hplan.errors import Interrupted, UsageError
@@ -34,7 +44,21 @@ from hplan.planner import hindsight
 from hplan.planner.base import Context, Planner, run_episode
 from hplan.planner.examples import Library, build_library
 from hplan.pool import choose, sample_record
+from hplan.records import (
+    CriticSample,
+    EpisodeRecord,
+    Header,
+    HindsightSample,
+    Manifest,
+    Metrics,
+    PoolSample,
+    hindsight_sample,
+    parse,
+)
+from hplan.results import latest
 
+# A stage's progress callback, called with each finished record as written (its JSON form: the CLI's progress bar
+# reads replay's plain records the same way).
 Tick = Callable[[dict[str, Any]], None]
 # What the results depend on: an artifact's header hashes exactly these, so where files go, caches, timeouts
 # and concurrency can change between a run and its resumption.
@@ -83,7 +107,7 @@ def make_pool(cfg: DictConfig) -> Path:
     env = environment(cfg)
     for e in chosen:
         if e.id not in log.done:
-            log.append(sample_record(e, env))
+            log.append(sample_record(e, env).to_dict())
     return path
 
 
@@ -95,18 +119,25 @@ def read_records(path: Path, stage: str, make: str) -> list[dict[str, Any]]:
     return read_jsonl(path, make)[1:]
 
 
-def usable(record: dict[str, Any], require_replay: bool) -> bool:
+def pool_samples(cfg: DictConfig) -> list[PoolSample]:
+    """The finished few-shot pool's samples."""
+    path = Path(cfg.pool.path)
+    return parse(PoolSample.from_dict, read_records(path, "few-shot pool", "hplan pool"), path)
+
+
+def usable(record: HindsightSample, require_replay: bool) -> bool:
     """Whether a hindsight record becomes an in-context example: a critic sample whose critic parsed; an
     actor sample, or with `relabel.require_replay` only one whose relabeled rollout replays to success."""
-    if record["kind"] == "critic":
-        return bool(record["critic"])
-    return record["check"]["success"] or not require_replay
+    if isinstance(record, CriticSample):
+        return bool(record.critic)
+    return record.check.success or not require_replay
 
 
 def library(cfg: DictConfig, models: Models, hindsight: bool) -> Library:
-    gt = read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")
-    hind = read_records(Path(cfg.relabel.path), "hindsight pool", "hplan relabel") if hindsight else []
-    hind = [r for r in hind if usable(r, cfg.relabel.require_replay)]
+    gt = pool_samples(cfg)
+    path = Path(cfg.relabel.path)
+    rows = read_records(path, "hindsight pool", "hplan relabel") if hindsight else []
+    hind = [h for h in parse(hindsight_sample, rows, path) if usable(h, cfg.relabel.require_replay)]
     return build_library(gt, hind, models.encoder, Path(cfg.encoder.cache_dir))
 
 
@@ -132,20 +163,18 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
         size = cfg.eval.concurrency
         for start in range(0, len(todo), size):
             chunk = todo[start : start + size]
-            results = await asyncio.gather(
-                *(run_episode(planner, e, env, ctx) for e in chunk), return_exceptions=True
-            )
+            results = await asyncio.gather(*(run_episode(planner, e, env, ctx) for e in chunk), return_exceptions=True)
             stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
             for episode, result in zip(chunk, results, strict=True):
                 if isinstance(result, LLMCallFailed):
-                    result = {"kind": "episode", **episode.ids(), "errored": True, "error": str(result)}
+                    result = EpisodeRecord(**episode.ids(), errored=True, error=str(result))
                 elif isinstance(result, BaseException):
                     if isinstance(result, BudgetExceeded):
                         continue
                     raise result
                 if stop is None:
-                    log.append(result)
-                    tick(result)
+                    log.append(written := result.to_dict())
+                    tick(written)
             if stop is not None:
                 raise BudgetExceeded(f"{stop} ({len(log.done)} episodes done, the rest left for a resumed run)")
 
@@ -161,11 +190,11 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
 def collect(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     """The planner on the pool tasks in their training scenes: Actor_gt alone proposes the W actions and
     each task's own sample is left out of its prompts."""
-    gt = read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")
+    gt = pool_samples(cfg)
     by_id = {e.id: e for e in episodes(cfg, "train")}
     # collect.limit takes the pool's task types in turn, so a small collection covers every type
-    turns = sorted(range(len(gt)), key=lambda i: (sum(r["task_type"] == gt[i]["task_type"] for r in gt[:i]), i))
-    todo = [by_id[gt[i]["episode_id"]] for i in turns][: cfg.collect.limit]
+    turns = sorted(range(len(gt)), key=lambda i: (sum(r.task_type == gt[i].task_type for r in gt[:i]), i))
+    todo = [by_id[gt[i].episode_id] for i in turns][: cfg.collect.limit]
     if "hindsight" not in cfg.planner:
         raise UsageError(f"collect runs the Hindsight Planner or an ablation of it, not planner={cfg.planner.name}")
     ccfg = OmegaConf.merge(cfg, {"planner": {"hindsight": False, "name": "collect"}})
@@ -184,8 +213,9 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     """Hindsight samples from the collected rollouts (the paper's Algorithm "Hindsight Prompt", in
     `hplan.planner.hindsight`): every pool task's rollout gets a Think, a completion and a critic, each
     prompt shown the task's ground-truth rollout."""
-    rollouts = read_records(Path(cfg.collect.dir) / "rollouts.jsonl", "collected rollouts", "hplan collect")
-    by_task = {r["episode_id"]: r for r in read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool")}
+    path = Path(cfg.collect.dir) / "rollouts.jsonl"
+    rollouts = parse(EpisodeRecord.from_dict, read_records(path, "collected rollouts", "hplan collect"), path)
+    by_task = {r.episode_id: r for r in pool_samples(cfg)}
     train = {e.id: e for e in episodes(cfg, "train")}
     models = Models(cfg)
     env = environment(cfg)
@@ -193,16 +223,16 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     log = JsonlLog(
         out,
         header("relabel", _node(cfg, *RESULT_KEYS, "collect.limit")),
-        expected=2 * sum(not r.get("errored") for r in rollouts),
+        expected=2 * sum(not r.errored for r in rollouts),
         key="id",
     )
     for r in rollouts:
-        if r["episode_id"] + "#hindsight" in log.done or r.get("errored"):
+        if r.episode_id + "#hindsight" in log.done or r.errored:
             continue
-        episode = train[r["episode_id"]]
-        job = hindsight.relabel(models.llm, models.mapper, by_task[r["episode_id"]], r, episode, env)
-        log.append(*asyncio.run(job))  # its two records whole or neither
-        tick(r)
+        episode = train[r.episode_id]
+        job = hindsight.relabel(models.llm, models.mapper, by_task[r.episode_id], r, episode, env)
+        log.append(*(sample.to_dict() for sample in asyncio.run(job)))  # its two records whole or neither
+        tick(r.to_dict())
     return out
 
 
@@ -231,37 +261,30 @@ def eval_header(cfg: DictConfig, split: str) -> dict[str, Any]:
     return header("eval", _node(cfg, *keys), split=split, planner=cfg.planner.name)
 
 
-def latest(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The last record of each episode (a rerun of an errored episode supersedes it)."""
-    return {r["episode_id"]: r for r in records}
-
-
 def evaluate(cfg: DictConfig, split: str, tick: Tick = lambda r: None, retry_errored: bool = False) -> dict[str, Any]:
     """Deploy the planner on the episodes of `split` (or the first eval.limit); episodes.jsonl + metrics.json."""
     eps = eval_episodes(cfg, split)
     out = eval_dir(cfg, split)
     head = eval_header(cfg, split)
     log = JsonlLog(out / "episodes.jsonl", head, expected=len(eps))
-    have = latest(log.records)
-    done = {i for i, r in have.items() if not (retry_errored and r.get("errored"))}
+    have = latest(parse(EpisodeRecord.from_dict, log.records, log.path))
+    done = {i for i, r in have.items() if not (retry_errored and r.errored)}
     for r in have.values():
-        tick(r)
+        tick(r.to_dict())
     models = Models(cfg)
     planner = build(cfg.planner, "planner")
     ctx = context(cfg, models, planner, leave_out=False)
     started = time.time()
     run_all(cfg, [e for e in eps if e.id not in done], log, planner, ctx, tick)
     order = {e.id: i for i, e in enumerate(eps)}
-    records = sorted((r for i, r in latest(log.records).items() if i in order), key=lambda r: order[r["episode_id"]])
-    metrics = eval_metrics(cfg, split, records, head, models.llm)
+    have = latest(parse(EpisodeRecord.from_dict, log.records, log.path))
+    records = sorted((r for i, r in have.items() if i in order), key=lambda r: order[r.episode_id])
     totals = models.totals()
     # what the LLM layer absorbed in this run (always 0 with the offline backend)
-    metrics["llm_faults"] = {
-        "retries": totals.retries if totals else 0,
-        "failed_calls": totals.failures if totals else 0,
-    }
+    faults = {"retries": totals.retries if totals else 0, "failed_calls": totals.failures if totals else 0}
+    metrics = replace(eval_metrics(cfg, split, records, head, models.llm), llm_faults=faults).to_dict()
     write_json(out / "metrics.json", metrics)
-    write_json(out / "manifest.json", manifest(models, started))
+    write_json(out / "manifest.json", manifest(models, started).to_dict())
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     return metrics
 
@@ -273,7 +296,7 @@ def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
     if n < 2:
         raise UsageError("nothing to merge: set eval.num_shards to the number of shards the runs used")
     head = eval_header(cfg, split)
-    records: list[dict[str, Any]] = []
+    records: list[EpisodeRecord] = []
     faults: list[dict[str, int]] = []
     walls = 0.0
     for i in range(n):
@@ -282,12 +305,13 @@ def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
         rows = read_jsonl(path)
         if not rows or rows[0].get("config_hash") != head["config_hash"]:
             raise UsageError(f"{path} was made with another config or is empty: rerun shard {i} with this config")
-        records += latest(rows[1:]).values()
+        records += latest(parse(EpisodeRecord.from_dict, rows[1:], path)).values()
+        make = f"hplan eval eval.shard={i}"
         if (shard / "metrics.json").is_file():
-            faults.append(json.loads((shard / "metrics.json").read_text()).get("llm_faults", {}))
+            faults.append(Metrics.from_dict(read_json(shard / "metrics.json", make)).llm_faults)
         if (shard / "manifest.json").is_file():
-            walls += json.loads((shard / "manifest.json").read_text())["wall_s"]
-    counts = Counter(r["episode_id"] for r in records)
+            walls += Manifest.from_dict(read_json(shard / "manifest.json", make)).wall_s
+    counts = Counter(r.episode_id for r in records)
     wanted = [e.id for e in episodes(cfg, split)[: cfg.eval.limit]]
     missing = [i for i in wanted if i not in counts]
     doubled = [i for i, c in counts.items() if c > 1 or i not in set(wanted)]
@@ -297,70 +321,75 @@ def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
             f"(e.g. {missing[:1]}), {len(doubled)} doubled or foreign (e.g. {doubled[:1]}): rerun the shards"
         )
     order = {e: i for i, e in enumerate(wanted)}
-    records.sort(key=lambda r: order[r["episode_id"]])
+    records.sort(key=lambda r: order[r.episode_id])
     out = eval_dir(OmegaConf.merge(cfg, {"eval": {"num_shards": 1, "shard": 0}}), split)
     with run_folder(out, cfg, overwrite=True) as tmp:
-        write_jsonl(tmp / "episodes.jsonl", [head, *records])
-        metrics = eval_metrics(cfg, split, records, head, Models(cfg).llm)
-        metrics["llm_faults"] = {k: sum(f.get(k, 0) for f in faults) for k in ("retries", "failed_calls")}
+        write_jsonl(tmp / "episodes.jsonl", [head, *(r.to_dict() for r in records)])
+        faults_sum = {k: sum(f.get(k, 0) for f in faults) for k in ("retries", "failed_calls")}
+        metrics = replace(eval_metrics(cfg, split, records, head, Models(cfg).llm), llm_faults=faults_sum).to_dict()
         write_json(tmp / "metrics.json", metrics)
-        write_json(
-            tmp / "manifest.json",
-            {"created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"), "wall_s": walls, "merged_shards": n},
-        )
+        merged = Manifest(created=_now(), wall_s=walls, git_commit=git_commit(), git_dirty=git_dirty(), merged_shards=n)
+        write_json(tmp / "manifest.json", merged.to_dict())
     return metrics
 
 
-def manifest(models: Models, started: float) -> dict[str, Any]:
-    """What varies between runs of one config, kept out of metrics.json: when, how long, what the cache
-    saved and what this run paid."""
+def _now() -> str:
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def manifest(models: Models, started: float) -> Manifest:
+    """What varies between runs of one config, kept out of metrics.json: when, how long, at which commit and
+    whether the tree was clean, what the cache saved and what this run paid."""
     totals = models.totals()
-    return {
-        "created": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "wall_s": round(time.time() - started, 3),
-        "cache": {"hits": totals.cache_hits, "misses": totals.cache_misses} if totals else {"hits": 0, "misses": 0},
-        "paid_usd": totals.cost_usd if totals else 0.0,
-        "answered_calls": totals.calls if totals else 0,
-    }
+    return Manifest(
+        created=_now(),
+        wall_s=round(time.time() - started, 3),
+        git_commit=git_commit(),
+        git_dirty=git_dirty(),
+        cache={"hits": totals.cache_hits, "misses": totals.cache_misses} if totals else {"hits": 0, "misses": 0},
+        paid_usd=totals.cost_usd if totals else 0.0,
+        answered_calls=totals.calls if totals else 0,
+    )
 
 
-def eval_metrics(cfg: DictConfig, split: str, records: list[dict], head: dict, llm: LLM) -> dict[str, Any]:
+def eval_metrics(cfg: DictConfig, split: str, records: list[EpisodeRecord], head: dict, llm: LLM) -> Metrics:
     beyond = evidence(records, episodes(cfg, split))  # intervals, split size, failure categories: hplan.evidence
-    errored = [r["episode_id"] for r in records if r.get("errored")]
-    records = [r for r in records if not r.get("errored")]
+    errored = [r.episode_id for r in records if r.errored]
+    records = [r for r in records if not r.errored]
     scores = [
-        EpisodeScore(r["task_type"], r["goal"]["satisfied"], r["goal"]["total"], r["expert_len"], r["low_steps"])
+        EpisodeScore(r.task_type, r.goal.satisfied, r.goal.total, r.expert_len, r.low_steps)
         for r in records
+        if r.goal is not None
     ]
     calls = Counter()
     for r in records:
-        calls.update(r["llm"]["calls"])
+        calls.update(r.llm.calls)
     n = max(len(records), 1)
     per_episode = {role: c / n for role, c in sorted(calls.items())}
     per_episode["total"] = sum(calls.values()) / n
     lengths: dict[str, list[int]] = {}
     for r in records:
-        lengths.setdefault(r["task_type"], []).append(sum(1 for g in r["executed"] if not g.startswith("Stop")))
-    return {
-        "stage": "eval",
-        "split": split,
-        "planner": cfg.planner.name,
-        "episodes": len(records),
-        "llm": {"backend": llm.backend.label, "model": cfg.llm.model, "description": llm.description},
-        "executor": dict(cfg.executor),
+        lengths.setdefault(r.task_type, []).append(r.subgoals)
+    return Metrics(
+        stage="eval",
+        split=split,
+        planner=cfg.planner.name,
+        episodes=len(records),
+        llm={"backend": llm.backend.label, "model": cfg.llm.model, "description": llm.description},
+        executor=dict(cfg.executor),
         **summarize(scores),
         **beyond,
-        "subgoal_length": {t: sum(v) / len(v) for t, v in sorted(lengths.items())},
-        "llm_calls": {"per_episode_mean": per_episode, "total": sum(calls.values())},
-        "tokens": {
-            "prompt": sum(r["llm"]["prompt_tokens"] for r in records),
-            "completion": sum(r["llm"]["completion_tokens"] for r in records),
+        subgoal_length={t: sum(v) / len(v) for t, v in sorted(lengths.items())},
+        llm_calls={"per_episode_mean": per_episode, "total": sum(calls.values())},
+        tokens={
+            "prompt": sum(r.llm.prompt_tokens for r in records),
+            "completion": sum(r.llm.completion_tokens for r in records),
         },
-        "cost_usd": sum(r["llm"]["cost_usd"] for r in records),
-        "parse_failures": sum(len(r["parse_failures"]) for r in records),
-        "end_reasons": dict(sorted(Counter(r["end_reason"] for r in records).items())),
-        "errored": len(errored),  # episodes whose LLM calls failed past the retry budget: `--retry-errored`
-        "errored_episodes": errored,
-        "git_commit": head["git_commit"],
-        "config_hash": head["config_hash"],
-    }
+        cost_usd=sum(r.llm.cost_usd for r in records),
+        parse_failures=sum(len(r.parse_failures) for r in records),
+        end_reasons=dict(sorted(Counter(r.end_reason for r in records).items())),
+        errored=len(errored),  # episodes whose LLM calls failed past the retry budget: `--retry-errored`
+        errored_episodes=errored,
+        git_commit=Header.from_dict(head).git_commit,
+        config_hash=Header.from_dict(head).config_hash,
+    )
