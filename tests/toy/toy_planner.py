@@ -19,6 +19,6 @@ class PickFirstPlanner(Planner):
     async def run(self, episode: Episode, rollout: Rollout, ctx: Context) -> None:
         first = next((t for t in rollout.env.seen() if t in PICKUPABLE), None)
         if first is not None:
-            rollout.execute(Subgoal("PickupObject", first), {"why": "the first thing seen"})
+            rollout.execute(Subgoal("PickupObject", first))
         if not rollout.env.done:
-            rollout.execute(STOP, {})
+            rollout.execute(STOP)
