@@ -17,6 +17,7 @@ from hplan.planner.examples import gt_critic_samples
 from hplan.planner.offline import OfflineBackend
 from hplan.planner.prompt import Prompt, Sample, Step, parse_action, parse_pddl, parse_value
 from hplan.pool import as_sample
+from hplan.records import PoolSample
 from hplan.retrieval import load_encoder
 from hplan.sim.executor import start_episode
 from hplan.stages import pipeline
@@ -28,11 +29,11 @@ def encoder(cache_dir):
 
 
 @pytest.fixture(scope="module")
-def pool(alfred_root, cache_dir, tmp_path_factory) -> list[dict]:
+def pool(alfred_root, cache_dir, tmp_path_factory) -> list[PoolSample]:
     path = tmp_path_factory.mktemp("pool") / "gt.jsonl"
     cfg = compose([f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"pool.path={path}"])
     pipeline.make_pool(cfg)
-    return pipeline.read_records(path, "pool", "hplan pool")
+    return pipeline.pool_samples(cfg)
 
 
 def greedy_rollout(backend: OfflineBackend, episode, examples, cfg, knowledge: PddlArgs) -> bool:
@@ -55,8 +56,8 @@ def test_actor_needs_examples_of_the_right_task_type(encoder, pool, valid_unseen
     backend = OfflineBackend(encoder)
     task_type = "pick_cool_then_place_in_recep"
     episodes = [e for e in valid_unseen if e.trial.task_type == task_type and not e.trial.pddl["object_sliced"]][:5]
-    right = [as_sample(r) for r in pool if r["task_type"] == task_type and not r["pddl"]["object_sliced"]][:2]
-    wrong = [as_sample(r) for r in pool if r["task_type"] in ("pick_and_place_simple", "look_at_obj_in_light")][:2]
+    right = [as_sample(r) for r in pool if r.task_type == task_type and not r.pddl.object_sliced][:2]
+    wrong = [as_sample(r) for r in pool if r.task_type in ("pick_and_place_simple", "look_at_obj_in_light")][:2]
     with_right = [greedy_rollout(backend, e, right, cfg, PddlArgs.of_trial(e.trial)) for e in episodes]
     with_wrong = [greedy_rollout(backend, e, wrong, cfg, PddlArgs.of_trial(e.trial)) for e in episodes]
     assert sum(with_right) >= 4, with_right  # unseen scenes: valid_unseen shares none with train
@@ -73,9 +74,7 @@ def test_changing_the_examples_changes_the_answer(encoder, pool):
     )
     by_type = {}
     for task_type in ("pick_cool_then_place_in_recep", "pick_heat_then_place_in_recep"):
-        examples = tuple(as_sample(r) for r in pool if r["task_type"] == task_type and not r["pddl"]["object_sliced"])[
-            :2
-        ]
+        examples = tuple(as_sample(r) for r in pool if r.task_type == task_type and not r.pddl.object_sliced)[:2]
         by_type[task_type] = parse_action(backend.learner.answer(Prompt("actor", examples, query)))
     assert by_type["pick_cool_then_place_in_recep"].target == "Fridge"
     assert by_type["pick_heat_then_place_in_recep"].target == "Microwave"

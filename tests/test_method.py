@@ -28,6 +28,7 @@ from hplan.planner.prompt import (
     parse_value,
 )
 from hplan.pool import as_sample
+from hplan.records import hindsight_sample
 from hplan.retrieval import LegalSpaceMapper, load_encoder
 from hplan.stages import pipeline
 
@@ -85,8 +86,9 @@ def test_require_replay_keeps_only_relabels_that_replay_to_success(base):
     actors = [r for r in hind if r["kind"] == "hindsight"]
     replayed = [r for r in actors if r["check"]["success"]]
     assert 0 < len(replayed) < len(actors), "the test needs relabels of both kinds"
-    assert all(pipeline.usable(r, require_replay=False) for r in actors)
-    assert [r for r in actors if pipeline.usable(r, require_replay=True)] == replayed
+    typed = [hindsight_sample(r) for r in actors]
+    assert all(pipeline.usable(r, require_replay=False) for r in typed)
+    assert [r.to_dict() for r in typed if pipeline.usable(r, require_replay=True)] == replayed
 
 
 def test_actors_propose_w_distinct_actions_from_a_deterministic_model(base, tmp_path):
@@ -236,7 +238,7 @@ def test_relabeling_completes_a_suboptimal_rollout_from_its_state(encoder):
 
 
 def test_pool_samples_render_as_appendix_examples(base):
-    pool = [as_sample(r) for r in records(Path(compose(base).pool.path))]
+    pool = [as_sample(r) for r in pipeline.pool_samples(compose(base))]
     query = replace(pool[0], steps=())
     adapter = Prompt("adapter", tuple(pool[1:6]), query).messages()[1][1]
     assert adapter.startswith("Here are 5 examples:\n\nTask: ")

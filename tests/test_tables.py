@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from conftest import episode_record
 
 from hplan import tables
 from hplan.alfred.vocab import TASK_TYPES
@@ -363,15 +364,14 @@ TYPES = ("pick_and_place_simple", "look_at_obj_in_light")
 def records_of(successes: list[bool]) -> list[dict]:
     """Episode records, three annotations per trial, trials of two task types in turn."""
     return [
-        {
-            "kind": "episode",
-            "episode_id": f"valid_seen/{TYPES[(i // 3) % 2]}-x/trial_T{i // 3}/{i % 3}",
-            "trial_id": f"trial_T{i // 3}",
-            "task_type": TYPES[(i // 3) % 2],
-            "goal": {"satisfied": int(ok), "total": 1, "success": ok},
-            "expert_len": 40,
-            "low_steps": 50,
-        }
+        episode_record(
+            episode_id=f"valid_seen/{TYPES[(i // 3) % 2]}-x/trial_T{i // 3}/{i % 3}",
+            trial_id=f"trial_T{i // 3}",
+            task_type=TYPES[(i // 3) % 2],
+            goal=(int(ok), 1),
+            expert_len=40,
+            low_steps=50,
+        ).to_dict()
         for i, ok in enumerate(successes)
     ]
 
@@ -381,10 +381,17 @@ def write_records_run(eval_dir: Path, planner: str, split: str, successes: list[
     computed by hplan from those records."""
     from hplan.alfred.metrics import EpisodeScore, summarize
     from hplan.intervals import intervals
+    from hplan.records import EpisodeRecord
+    from hplan.results import frame
 
     records = records_of(successes)
     scores = [EpisodeScore(r["task_type"], r["goal"]["satisfied"], 1, 40, 50) for r in records]
-    figures = {**summarize(scores), "ci": intervals(records), "episodes": len(records), "split_episodes": len(records)}
+    figures = {
+        **summarize(scores),
+        "ci": intervals(frame([EpisodeRecord.from_dict(r) for r in records])),
+        "episodes": len(records),
+        "split_episodes": len(records),
+    }
     folder = write_run(eval_dir, planner, split, **{**figures, **extra})
     head = {"kind": "header", "stage": "eval", "planner": planner, "split": split, "key": "episode_id",
             "expected": len(records)}  # fmt: skip

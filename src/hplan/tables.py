@@ -17,7 +17,6 @@ with their source) stand beside ours in columns marked paper, and every header s
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -34,7 +33,7 @@ from hplan import results
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.stats import PAPER_TABLE4
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.artifacts import write_atomic
+from hplan.artifacts import read_json, write_atomic
 from hplan.compare import both_completed
 from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
@@ -257,16 +256,12 @@ def load_run(eval_dir: Path, planner: str, split: str) -> Run:
     """Read `<eval_dir>/<planner>-<split>/metrics.json`; a missing or wrong one is a UsageError saying what to run."""
     name = run_name(planner, split)
     path = Path(eval_dir) / name / "metrics.json"
-    make = f"run `hplan eval --split {split} planner={planner}`"
-    if not path.is_file():
-        raise UsageError(f"{path} is missing: {make} first")
-    try:
-        metrics = json.loads(path.read_text())
-    except ValueError as exc:
-        raise UsageError(f"{path} is not valid JSON ({exc}): {make} again") from None
+    command = f"hplan eval --split {split} planner={planner}"
+    make = f"run `{command}`"
+    metrics = read_json(path, command)  # a newer schema_version is refused
     manifest = path.with_name("manifest.json")  # when and how long: kept apart so metrics.json is reproducible
     if manifest.is_file():
-        metrics = {**json.loads(manifest.read_text()), **metrics}
+        metrics = {**read_json(manifest, command), **metrics}
     if metrics.get("split") != split or metrics.get("planner") != planner:
         raise UsageError(
             f"{path} holds planner {metrics.get('planner')} on {metrics.get('split')}, "
