@@ -16,9 +16,11 @@ import socket
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from hplan.errors import HplanError, UsageError
 from hplan.llm.backends import Claim, Completion, Request
@@ -32,7 +34,21 @@ CREATE TABLE IF NOT EXISTS responses (
     prompt_tokens INTEGER NOT NULL,
     completion_tokens INTEGER NOT NULL,
     cost_usd REAL NOT NULL,
-    paid INTEGER NOT NULL DEFAULT 1  -- how often this request was answered (more than 1: paid twice)
+    paid INTEGER NOT NULL DEFAULT 1,  -- how often this request was answered (more than 1: paid twice)
+    messages TEXT  -- the request's messages, JSON [[role, [paragraph id, ...]], ...] (NULL: not recorded)
+)
+""",
+    """
+CREATE TABLE IF NOT EXISTS paragraphs (  -- each paragraph of the messages once, as its lines
+    id INTEGER PRIMARY KEY,
+    digest BLOB NOT NULL UNIQUE,  -- the blake2b-128 of its text
+    lines TEXT NOT NULL  -- JSON [line id, ...]
+)
+""",
+    """
+CREATE TABLE IF NOT EXISTS lines (  -- each line of the paragraphs once
+    id INTEGER PRIMARY KEY,
+    text TEXT NOT NULL UNIQUE
 )
 """,
     """
@@ -44,9 +60,21 @@ CREATE TABLE IF NOT EXISTS claims (  -- requests being asked right now, and by w
 )
 """,
 )
+# Messages are stored as their paragraphs ("\n\n"-separated) and the paragraphs as their lines, each once: a
+# role's text and its retrieved examples repeat in every call of an episode, and a query repeats the lines of
+# the last one (the task, what is known and seen, the sub-goals so far), so a call adds a few bytes.
+PARAGRAPH = "\n\n"
 # A claim older than this is taken over even when its owner cannot be seen to have died (another host): no
 # call with its retries takes that long.
 CLAIM_TIMEOUT_S = 1800.0
+
+
+@dataclass(frozen=True)
+class Exchange:
+    """A recorded request: its messages (None where the cache holds only the answer) and its answers."""
+
+    messages: tuple[tuple[str, str], ...] | None
+    texts: list[str]
 
 
 class CacheLost(HplanError):
@@ -83,6 +111,7 @@ class ResponseCache:
         except sqlite3.DatabaseError as error:
             raise self._unreadable(error) from None
         self._identity = _identity(self.path)
+        self._ids: dict[tuple[str, bytes | str], int] = {}  # the ids of the paragraphs (by digest) and lines committed
 
     def _connect(self) -> sqlite3.Connection:
         """The cache opened to read and write (created when missing), or a clear error for a path that cannot
@@ -106,6 +135,8 @@ class ResponseCache:
         db.execute("PRAGMA journal_mode = WAL")
         for table in _SCHEMA:
             db.execute(table)
+        if "messages" not in _columns(db):  # a cache made before hplan stored the messages
+            db.execute("ALTER TABLE responses ADD COLUMN messages TEXT")
         return db
 
     def _connect_readonly(self) -> sqlite3.Connection:
@@ -168,8 +199,11 @@ class ResponseCache:
             return
         key = request_key(request)
         with self._transaction():
+            messages, ids = self._store_messages(request.messages)
             self._db.execute(
-                "INSERT INTO responses VALUES (?, ?, ?, ?, ?, ?, 1) ON CONFLICT(key) DO UPDATE SET paid = paid + 1",
+                "INSERT INTO responses (key, model, texts, prompt_tokens, completion_tokens, cost_usd, paid, "
+                "messages) VALUES (?, ?, ?, ?, ?, ?, 1, ?) ON CONFLICT(key) DO UPDATE SET paid = paid + 1, "
+                "messages = coalesce(messages, excluded.messages)",
                 (
                     key,
                     request.model,
@@ -177,9 +211,69 @@ class ResponseCache:
                     completion.prompt_tokens,
                     completion.completion_tokens,
                     completion.cost_usd,
+                    messages,
                 ),
             )
             self._db.execute("DELETE FROM claims WHERE key = ?", (key,))
+        self._ids |= ids
+
+    def _store_messages(self, messages: tuple[tuple[str, str], ...]) -> tuple[str, dict]:
+        """`messages` as the JSON of their paragraph ids, storing the paragraphs and lines not stored yet (in
+        the caller's transaction); the new ids, to remember once it commits."""
+        new: dict[tuple[str, bytes | str], int] = {}
+
+        def line_id(text: str) -> int:
+            if (found := self._ids.get(("line", text), new.get(("line", text)))) is None:
+                self._db.execute("INSERT OR IGNORE INTO lines (text) VALUES (?)", (text,))
+                found = self._db.execute("SELECT id FROM lines WHERE text = ?", (text,)).fetchone()[0]
+                new[("line", text)] = found
+            return found
+
+        def paragraph_id(text: str) -> int:
+            digest = hashlib.blake2b(text.encode(), digest_size=16).digest()
+            if (found := self._ids.get(("paragraph", digest), new.get(("paragraph", digest)))) is None:
+                lines = json.dumps([line_id(line) for line in text.split("\n")], separators=(",", ":"))
+                self._db.execute("INSERT OR IGNORE INTO paragraphs (digest, lines) VALUES (?, ?)", (digest, lines))
+                found = self._db.execute("SELECT id FROM paragraphs WHERE digest = ?", (digest,)).fetchone()[0]
+                new[("paragraph", digest)] = found
+            return found
+
+        refs = [[role, [paragraph_id(p) for p in content.split(PARAGRAPH)]] for role, content in messages]
+        return json.dumps(refs, separators=(",", ":")), new
+
+    def exchanges(self, keys: Iterable[str]) -> dict[str, Exchange]:
+        """The recorded requests named by `keys` (a key not recorded is left out): their answers, and their
+        messages where this hplan stored them (a cache made before it did holds answers only)."""
+        with self._guard():
+            with_messages = "messages" in _columns(self._db)
+            column = "messages" if with_messages else "NULL"
+            rows = {
+                key: (json.loads(texts), None if refs is None else json.loads(refs))
+                for key, texts, refs in self._rows(f"SELECT key, texts, {column} FROM responses WHERE key IN", keys)
+            }
+            paragraph_ids = {i for _, refs in rows.values() for _, ids in refs or () for i in ids}
+            paragraphs = {
+                i: json.loads(lines)
+                for i, lines in self._rows("SELECT id, lines FROM paragraphs WHERE id IN", paragraph_ids)
+            }
+            line_ids = {i for ids in paragraphs.values() for i in ids}
+            lines = dict(self._rows("SELECT id, text FROM lines WHERE id IN", line_ids))
+        text = {i: "\n".join(lines[j] for j in ids) for i, ids in paragraphs.items()}
+        return {
+            key: Exchange(
+                None if refs is None else tuple((role, PARAGRAPH.join(text[i] for i in ids)) for role, ids in refs),
+                answers,
+            )
+            for key, (answers, refs) in rows.items()
+        }
+
+    def _rows(self, select: str, values: Iterable[Any]) -> list[tuple]:
+        """`select ... IN (values)`, in chunks that SQLite's parameter limit allows."""
+        values, rows = list(values), []
+        for start in range(0, len(values), 500):
+            chunk = values[start : start + 500]
+            rows += self._db.execute(f"{select} ({','.join('?' * len(chunk))})", chunk).fetchall()
+        return rows
 
     def answers(self) -> dict[str, list[str]]:
         """Every recorded request key and its texts: what the loopback server replays."""
@@ -244,6 +338,10 @@ class ResponseCache:
             f"{self.path}: not a usable LLM response cache ({error}): move it aside, or set llm.cache_path to "
             "another file, to start a new cache"
         )
+
+
+def _columns(db: sqlite3.Connection) -> set[str]:
+    return {row[1] for row in db.execute("PRAGMA table_info(responses)")}
 
 
 def _identity(path: Path) -> tuple[int, int] | None:

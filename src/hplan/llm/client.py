@@ -2,7 +2,8 @@
 
 The LLM layer knows prompts only as rendered chat messages (`ChatPrompt`), not what they are about: the
 planner's prompts and the benchmark's words live on the planner's side (`hplan.planner.prompt`). `Calls`
-parses each reply and keeps the unparsable ones; `Meter` counts an episode's calls, tokens and cost.
+parses each reply, keeps the unparsable ones and the request key of every call (what the response cache
+files its prompt and reply under); `Meter` counts an episode's calls, tokens and cost.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
 
 from hplan.llm.backends import Backend, Request
+from hplan.llm.cache import request_key
 
 T = TypeVar("T")
 
@@ -63,20 +65,37 @@ class Calls:
         self.llm = llm
         self.meter = Meter()
         self._failures: list[dict[str, str] | None] = []
+        self._keys: list[str] = []
+        self._taken = 0  # the calls whose keys `take_requests` has handed out
 
     async def ask(self, prompt: ChatPrompt, parse: Callable[[str], T], fallback: T) -> T:
         slot = len(self._failures)
         self._failures.append(None)  # the call's place, taken before it awaits
-        text = await self.llm.ask(prompt, self.meter)
+        self._keys.append("")
+        reply = await self.llm.ask(prompt, self.meter)
+        self._keys[slot] = reply.key
         try:
-            return parse(text)
+            return parse(reply.text)
         except ParseError as exc:
-            self._failures[slot] = {"role": prompt.role, "raw": text, "error": str(exc)}
+            self._failures[slot] = {"role": prompt.role, "raw": reply.text, "error": str(exc)}
             return fallback
+
+    def take_requests(self) -> list[str]:
+        """The request keys of the calls made since the last take, in call order: one planning step's."""
+        keys, self._taken = self._keys[self._taken :], len(self._keys)
+        return keys
 
     @property
     def parse_failures(self) -> list[dict[str, str]]:
         return [f for f in self._failures if f is not None]
+
+
+@dataclass(frozen=True)
+class Reply:
+    """A call's reply and its request key (`hplan.llm.cache.request_key`)."""
+
+    text: str
+    key: str
 
 
 class LLM:
@@ -86,7 +105,7 @@ class LLM:
         self.description = description
         self.temperature = temperature
 
-    async def ask(self, prompt: ChatPrompt, meter: Meter) -> str:
+    async def ask(self, prompt: ChatPrompt, meter: Meter) -> Reply:
         """The reply to one rendered prompt (one sample: an Actor asked for n actions lists them in it)."""
         request = Request(
             self.model,
@@ -99,4 +118,4 @@ class LLM:
         meter.prompt_tokens += completion.prompt_tokens
         meter.completion_tokens += completion.completion_tokens
         meter.costs.append(completion.cost_usd)
-        return completion.texts[0]
+        return Reply(completion.texts[0], request_key(request))

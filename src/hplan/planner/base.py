@@ -36,17 +36,20 @@ class Context:
 @dataclass
 class Rollout:
     """An episode as it runs: the environment, the sub-goals executed with their feedback, and one record per
-    planning step (what the planner decided and why, then what happened)."""
+    planning step (what the planner decided and why, the request keys of the LLM calls it made to decide,
+    then what happened)."""
 
     env: EpisodeEnv
     history: tuple[Step, ...] = ()
     records: list[dict[str, Any]] = field(default_factory=list)
 
-    def execute(self, action: Subgoal, info: dict[str, Any]) -> Step:
+    def execute(self, action: Subgoal, info: dict[str, Any], calls: Calls | None = None) -> Step:
+        """Run `action`; its record holds `info` and the keys of the calls made since the last step."""
         feedback = self.env.step(action)
         self.records.append(
             {
                 **info,
+                "requests": calls.take_requests() if calls else [],
                 "choice": str(action),
                 "success": feedback.success,
                 "feedback": feedback.message,

@@ -92,7 +92,7 @@ class HindsightPlanner(Planner):
             seen = rollout.env.seen()
             pddl = await prompts.adapt(seen)
             action, trace = await prompts.search(pddl, seen, rollout.history)
-            rollout.execute(action, {"adapter": pddl.as_dict() if pddl else None, "search": trace})
+            rollout.execute(action, {"adapter": pddl.as_dict() if pddl else None, "search": trace}, prompts.calls)
             if rollout.env.done:
                 break
         return prompts.calls

@@ -41,7 +41,7 @@ class LLMPlanner(Planner):
                     prompt = Prompt("plan", examples, query, knowledge=False, instructions=self.step_instructions)
                     queue = [legal(ctx.mapper, g, seen) for g in await calls.ask(prompt, parse_actions, [STOP])]
             action = queue.pop(0)
-            step = rollout.execute(action, {"plan": [str(g) for g in [action, *queue]]})
+            step = rollout.execute(action, {"plan": [str(g) for g in [action, *queue]]}, calls)
             if rollout.env.done:
                 break
             if not step.ok and self.replan:
