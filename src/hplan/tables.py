@@ -2,6 +2,9 @@
 out, written as Markdown, CSV and LaTeX, each with a header that says how it was made.
 
 Every table function returns `(DataFrame, Provenance)`; `write_table` writes `<name>.md`, `.csv` and `.tex`.
+The tables `hplan tables` makes are registered in `TABLES` (`register`, at the end of this module): the CLI
+lists them, `hplan estimate --table` prices the planners they need, and a new table is a function and one
+`register` line.
 Rates are shown in percent with one decimal, sub-goal lengths with two; a missing figure is "—" in Markdown
 and LaTeX and an empty cell in CSV. A figure's companions are columns of their own in the CSV and join its
 cell in Markdown and LaTeX: `<c> lo` and `<c> hi` (its 95 % interval, hplan.intervals) as "[lo, hi]",
@@ -16,9 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -29,10 +30,12 @@ import pandas as pd
 import yaml
 
 from hplan import intervals as iv
+from hplan import results
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.stats import PAPER_TABLE4
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.compare import both_completed, load
+from hplan.artifacts import write_atomic
+from hplan.compare import both_completed
 from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
 
@@ -137,9 +140,10 @@ class Run:
         return bool(self.planner.get("step_instructions"))
 
     @cached_property
-    def records(self) -> list[dict[str, Any]] | None:
-        """The run's episode records (episodes.jsonl beside metrics.json), for paired tests; None without."""
-        return load(self.path.parent).records if self.path.with_name("episodes.jsonl").is_file() else None
+    def records(self) -> pd.DataFrame | None:
+        """The run's episodes (hplan.results.load of episodes.jsonl beside metrics.json), for paired tests;
+        None without."""
+        return results.load(self.path.parent) if self.path.with_name("episodes.jsonl").is_file() else None
 
     def figures(self, task_type: str | None = None) -> dict[str, Any]:
         """metrics.json's figures overall, or of one task type ({} where it has none)."""
@@ -320,7 +324,7 @@ def _ours(runs: Mapping[str, Run], splits: Sequence[str]) -> dict[str, float]:
     return row
 
 
-def _pooled(runs: Sequence[Run]) -> list[dict[str, Any]]:
+def _pooled(runs: Sequence[Run]) -> pd.DataFrame:
     """The episode records of runs of one variant over several pool seeds as one run: each episode id is
     prefixed with its seed's place, so two variants pair seed by seed; the trial stays the cluster."""
     pooled = []
@@ -329,8 +333,8 @@ def _pooled(runs: Sequence[Run]) -> list[dict[str, Any]]:
             raise UsageError(
                 f"{run.path.parent} has no episodes.jsonl, which pooling seeds needs: run its `hplan eval` again"
             )
-        pooled += [{**r, "episode_id": f"{i}:{r['episode_id']}"} for r in run.records]
-    return pooled
+        pooled.append(run.records.assign(episode_id=f"{i}:" + run.records["episode_id"]))
+    return pd.concat(pooled, ignore_index=True)
 
 
 def _paired(runs: Sequence[Run], bases: Sequence[Run]) -> dict[str, iv.Paired] | None:
@@ -339,7 +343,7 @@ def _paired(runs: Sequence[Run], bases: Sequence[Run]) -> dict[str, iv.Paired] |
     if any(r.records is None for r in (*runs, *bases)):
         return None
     a, b = both_completed(_pooled(runs), _pooled(bases))
-    return iv.compare_records(a, b) if a else None
+    return iv.compare_records(a, b) if len(a) else None
 
 
 def _delta(paired: iv.Paired | None, label: str, fallback: float | None = None) -> dict[str, float]:
@@ -796,17 +800,6 @@ def to_latex(df: pd.DataFrame, header: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_table(name: str, df: pd.DataFrame, header: Provenance | str, out_dir: Path | str) -> list[Path]:
     """Write `<out_dir>/<name>.md`, `.csv` and `.tex`, each atomically (a temp file beside it, then os.replace)."""
     if not name or "/" in name or name.startswith("."):
@@ -820,6 +813,96 @@ def write_table(name: str, df: pd.DataFrame, header: Provenance | str, out_dir: 
     paths = []
     for ext, render in ((".md", to_markdown), (".csv", to_csv), (".tex", to_latex)):
         path = out / f"{name}{ext}"
-        _write_atomic(path, render(df, lines))
+        write_atomic(path, render(df, lines))
         paths.append(path)
     return paths
+
+
+# --- the registry --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Sources:
+    """What a registered table is made from: the eval folder of each pool seed (one unless `--seeds`), and
+    the expert's sub-goal lengths per split and task type (read from the dataset only when a table asks)."""
+
+    eval_dirs: tuple[Path, ...]
+    expert: Callable[[], Mapping[str, Mapping[str, float]]]
+
+    @property
+    def eval_dir(self) -> Path:
+        """The one eval folder of a table that does not pool seeds."""
+        if len(self.eval_dirs) > 1:
+            raise UsageError(
+                "--seeds pools the pool seeds in table3 only: add --table table3, or make the other tables for one "
+                "seed (pool.seed=N)"
+            )
+        return self.eval_dirs[0]
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """A table `hplan tables` makes: what it shows, the planners whose runs it reads on both valid splits
+    (what its make target evaluates; empty: whichever runs exist) and how it is made."""
+
+    name: str
+    summary: str
+    planners: tuple[str, ...]
+    make: Callable[[Sources], tuple[pd.DataFrame, Provenance]]
+
+
+TABLES: dict[str, TableSpec] = {}
+
+
+def register(name: str, summary: str, planners: Sequence[str], make: Callable[[Sources], Any]) -> None:
+    """Add a table to `hplan tables` (and `hplan estimate --table` when it names its planners)."""
+    if name in TABLES:
+        raise ValueError(f"table {name!r} is registered twice")
+    TABLES[name] = TableSpec(name, summary, tuple(planners), make)
+
+
+def table_spec(name: str) -> TableSpec:
+    """The registered table `name`; another name is a UsageError listing the tables there are."""
+    if name not in TABLES:
+        raise UsageError(
+            f"unknown table {name!r}: choose {', '.join(TABLES)} (`hplan tables --list` says what each shows)"
+        )
+    return TABLES[name]
+
+
+register(
+    "table2",
+    "SR and GC per planner on both valid splits, the paper's Table 2 beside",
+    PLANNERS,
+    lambda src: table2(src.eval_dir),
+)
+register(
+    "table3",
+    "the ablation (w/o Adapter, w/o hindsight), SR and GC, paper's Table 3; --seeds pools seeds",
+    tuple(ABLATIONS),
+    lambda src: table3(src.eval_dirs),
+)
+register(
+    "table4",
+    "average sub-goal length per task type, expert and as planned (paper's Table 4)",
+    tuple(ABLATIONS),
+    lambda src: table4(src.expert(), src.eval_dir, planners=tuple(ABLATIONS)),
+)
+register(
+    "table5",
+    "SR per task type on valid_seen for the three ablation variants (paper's Table 5)",
+    tuple(ABLATIONS),
+    lambda src: table5(src.eval_dir),
+)
+register(
+    "failures",
+    "episodes per failure category, per planner and split",
+    (),
+    lambda src: failures(src.eval_dir),
+)
+register(
+    "adapter",
+    "the Adapter's accuracy per PDDL key, first and last planning step",
+    (),
+    lambda src: adapter(src.eval_dir),
+)
