@@ -391,6 +391,22 @@ def _table_names(incomplete: str) -> list[str]:
     return [name for name in TABLES if name.startswith(incomplete)]
 
 
+@app.command()
+@reports_errors
+def report(
+    runs: list[Path] = typer.Argument(None, help="Eval run folders (default: every finished run under eval.dir)."),
+    out: Path = typer.Option(None, help="The report's folder (default: runs/report; an earlier report is replaced)."),
+) -> None:
+    """A static HTML report of eval runs, one folder that opens from disk: metrics with intervals, provenance,
+    plots, and an episode browser with every planning step and its prompts and replies from the cache."""
+    from hplan import report as r
+
+    cfg = compose([])
+    built = r.build(runs or r.runs_under(Path(cfg.eval.dir)), out or Path(cfg.runs_dir) / "report")
+    for line in r.describe(built):
+        console.print(line, highlight=False, soft_wrap=True)
+
+
 @app.command(**OVERRIDES)
 @reports_errors
 def tables(
