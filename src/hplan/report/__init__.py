@@ -123,8 +123,9 @@ def build(run_dirs: Sequence[Path], out: Path) -> Built:
 
 
 def _load(path: Path) -> RunData:
-    """A run folder through hplan.results, with its metrics.json, manifest.json and config.yaml."""
-    episodes = results.load(path)
+    """A run folder through hplan.results (the frames of `load` and `load_steps`), with its metrics.json,
+    manifest.json and config.yaml."""
+    _, records = results.episode_records(path)  # read once for both frames
     metrics_path = path / "metrics.json"
     if not metrics_path.is_file():
         raise UsageError(
@@ -135,8 +136,9 @@ def _load(path: Path) -> RunData:
         metrics = {**json.loads((path / "manifest.json").read_text()), **metrics}
     config = yaml.safe_load((path / "config.yaml").read_text()) if (path / "config.yaml").is_file() else {}
     steps: dict[str, list[dict[str, Any]]] = {}
-    for step in results.load_steps(path).to_dict("records"):
+    for step in results.steps(records).to_dict("records"):
         steps.setdefault(step["episode_id"], []).append(step)
+    episodes = results.frame(records, metrics.get("failure_of"))
     return RunData(path.name, path, metrics, config or {}, episodes, steps, "")
 
 
