@@ -358,19 +358,21 @@ def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | No
         "truth": truth,
         "steps": steps,
         "recorded": bool(keys),
-        "calls": _pack({key: run.exchanges[key] for key in keys if key in run.exchanges}),
+        "calls": _pack([s["requests"] for s in steps], run.exchanges),
     }
 
 
 _ROLE_OF = {role_text(role): role for role in ROLES}  # a request's role, told by its system message
 
 
-def _pack(exchanges: Mapping[str, Exchange]) -> str:
-    """The calls of one episode for its page: JSON {"p": [paragraph, ...], "x": {key: {"role", "m": [[role,
-    [paragraph index, ...]], ...] or null, "r": [reply, ...]}}}, each paragraph once, deflated and base64'd."""
+def _pack(steps: Sequence[Sequence[str]], exchanges: Mapping[str, Exchange]) -> str:
+    """The calls of one episode for its page: JSON {"s": [[request key, ...] per step], "p": [paragraph, ...],
+    "x": {key: {"role", "m": [[role, [paragraph index, ...]], ...] or null, "r": [reply, ...]}}} (a key the
+    cache does not hold is left out of "x"), each paragraph once, deflated and base64'd."""
     paragraphs: dict[str, int] = {}
     calls = {}
-    for key, exchange in exchanges.items():
+    for key in (k for keys in steps for k in keys if k in exchanges):
+        exchange = exchanges[key]
         messages = None
         if exchange.messages is not None:
             messages = [
@@ -379,7 +381,7 @@ def _pack(exchanges: Mapping[str, Exchange]) -> str:
             ]
         system = exchange.messages[0][1] if exchange.messages else ""
         calls[key] = {"role": _ROLE_OF.get(system, "unknown"), "m": messages, "r": exchange.texts}
-    payload = json.dumps({"p": list(paragraphs), "x": calls}, ensure_ascii=False, separators=(",", ":"))
+    payload = json.dumps({"s": steps, "p": list(paragraphs), "x": calls}, ensure_ascii=False, separators=(",", ":"))
     return base64.b64encode(zlib.compress(payload.encode(), 6)).decode("ascii")
 
 

@@ -28,7 +28,7 @@ async function showCalls(button) {
   const box = button.parentElement, data = await calls(box.dataset.run);
   const pre = (title, text) => { const d = document.createElement("div"), p = document.createElement("pre");
     d.textContent = title; p.textContent = text; d.append(p); return d; };
-  box.querySelector(".list").replaceChildren(...box.dataset.keys.split(" ").map((key, i) => {
+  box.querySelector(".list").replaceChildren(...data.s[box.dataset.step].map((key, i) => {
     const call = data.x[key], item = document.createElement("details");
     item.className = "call";
     const summary = document.createElement("summary");
