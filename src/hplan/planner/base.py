@@ -37,7 +37,8 @@ class Context:
 @dataclass
 class Rollout:
     """An episode as it runs: the environment, the sub-goals executed with their feedback, and one record per
-    planning step (what the planner decided and why, then what happened)."""
+    planning step (what the planner decided and why, the request keys of the LLM calls it made to decide,
+    then what happened)."""
 
     env: EpisodeEnv
     history: tuple[Step, ...] = ()

@@ -93,7 +93,7 @@ class HindsightPlanner(Planner):
             seen = rollout.env.seen()
             pddl = await prompts.adapt(seen)
             action, trace = await prompts.search(pddl, seen, rollout.history)
-            rollout.execute(action, adapter=pddl, search=trace)
+            rollout.execute(action, adapter=pddl, search=trace, requests=prompts.calls.take_requests())
             if rollout.env.done:
                 break
         return prompts.calls
