@@ -68,10 +68,55 @@ def git_dirty() -> bool | None:
 
 def header(stage: str, cfg: DictConfig, **extra: Any) -> dict[str, Any]:
     """The first record of every JSONL artifact (hplan.records.Header): what made it, so runs with other
-    configs never mix."""
+    configs never mix. It keeps the hashed config itself, so that a refusal names the keys that differ."""
     return Header(
-        stage=stage, config_hash=config_hash(cfg), git_commit=git_commit(), hplan_version=__version__, **extra
+        stage=stage,
+        config_hash=config_hash(cfg),
+        config=OmegaConf.to_container(cfg, resolve=True),
+        git_commit=git_commit(),
+        hplan_version=__version__,
+        **extra,
     ).to_dict()
+
+
+def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
+    """A config as dotted keys: {"planner": {"width": 2}} is {"planner.width": 2}."""
+    if not isinstance(node, dict) or not node:
+        return {prefix: node}
+    return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}.{key}" if prefix else key).items()}
+
+
+def differences(old: dict[str, Any], new: dict[str, Any], most: int = 6) -> str:
+    """The keys two configs disagree on, each as `key: old → new` (`—` where one has no such key), at most
+    `most` of them and how many more."""
+    a, b = _flat(old), _flat(new)
+    keys = sorted(k for k in a.keys() | b.keys() if a.get(k, _NONE) != b.get(k, _NONE))
+    text = ", ".join(f"{k}: {_shown(a.get(k, _NONE))} → {_shown(b.get(k, _NONE))}" for k in keys[:most])
+    return text + (f" and {len(keys) - most} more" if len(keys) > most else "")
+
+
+_NONE = object()  # a key one config has and the other lacks
+
+
+def mismatch(path: Path, old: dict[str, Any], head: dict[str, Any], fix: str) -> UsageError:
+    """The refusal of an artifact whose header `old` is of another config than `head`: the keys that differ,
+    then `fix` (a header from before hplan kept its config has only its hash to show)."""
+    if "config" not in old:
+        return UsageError(
+            f"{path} was made with another config (hash {old.get('config_hash')} vs {head['config_hash']}): "
+            "choose another output path, or move that file aside"
+        )
+    return UsageError(
+        f"{path} was made with another config ({differences(old['config'], head['config'])}; its value → "
+        f"this run's): {fix}"
+    )
+
+
+def _shown(value: Any) -> str:
+    """A config value as an override writes it (null, true, [1, 2]); — for a missing key."""
+    if value is _NONE:
+        return "—"
+    return json.dumps(value) if value is None or isinstance(value, bool | list) else str(value)
 
 
 def dumps(record: dict[str, Any]) -> str:
@@ -212,14 +257,31 @@ def repair_jsonl(path: Path) -> tuple[int, list[int], Path | None]:
         raise UsageError(f"{path}: its header line is damaged, so nothing says what made it: move it aside and rerun")
     if not dropped:
         return len(good) - 1, [], None
-    aside = path.with_name(f"{path.name}.damaged")
-    for n in itertools.count(1):
-        if not aside.exists():
-            break
-        aside = path.with_name(f"{path.name}.damaged{n}")
+    aside = free_name(path, ".damaged")
     shutil.copy2(path, aside)
     write_atomic(path, b"".join(line + b"\n" for line in good))
     return len(good) - 1, dropped, aside
+
+
+def free_name(path: Path, suffix: str) -> Path:
+    """The first name beside `path` not taken of `<name><suffix>`, `<name><suffix>1`, `<name><suffix>2`, ...:
+    where an original is put aside, never over another."""
+    for n in itertools.count():
+        aside = path.with_name(f"{path.name}{suffix}{n or ''}")
+        if not aside.exists():
+            return aside
+    raise AssertionError("unreachable")
+
+
+def set_aside(folder: Path, log: Path) -> Path:
+    """Move a run folder to a free name beside it (`<name>.old`, `.old1`, ...), never deleting it, and return
+    where it went; refused while another process writes its log (`log`, inside it)."""
+    log = log.resolve()  # the lock's key, before the folder moves
+    _lock(log)
+    aside = free_name(folder, ".old")
+    os.replace(folder, aside)
+    _unlock(log)
+    return aside
 
 
 @contextmanager
@@ -276,18 +338,39 @@ def _lock(path: Path) -> None:
     _HELD[key] = lock
 
 
+def _unlock(path: Path) -> None:
+    """Let go of the lock `_lock(path)` took (for a log set aside or removed before this process ends)."""
+    lock = _HELD.pop(path.resolve(), None)
+    if lock is not None:
+        lock.close()
+
+
 class JsonlLog:
     """An append-only JSONL artifact that a stopped run resumes: a header, then one record per line, each
     written whole and fsynced. The header says how many distinct records (by `key`) the finished artifact
     holds, so that readers tell a finished artifact from a stopped one. One process writes it at a time.
 
-    On reopening, a header from another config is refused, a last record that lost its newline gets it back,
-    a torn last line (a crash mid-write) is dropped with a warning, and the expected count is updated (a
-    larger eval.limit resumes the same log)."""
+    On reopening, a header from another config is refused (naming the keys that differ, and then `fix`), a
+    last record that lost its newline gets it back, a torn last line (a crash mid-write) is dropped with a
+    warning, and the expected count is updated.
 
-    def __init__(self, path: Path, head: dict[str, Any], expected: int, key: str = "episode_id"):
+    Used as a context manager, a log this process created is removed again, with its lock and the folders made
+    for it, when the block fails before its first record: a run that could not start leaves nothing behind."""
+
+    def __init__(
+        self,
+        path: Path,
+        head: dict[str, Any],
+        expected: int,
+        key: str = "episode_id",
+        fix: str = "choose another output path, or move that file aside",
+    ):
         self.path = path
         self.key = key
+        self.fix = fix
+        # what this log creates: the topmost of its folders that is missing, else the file itself (None: it exists)
+        missing = [p for p in (path, *path.parents) if not p.exists()]
+        self._made = missing[-1] if missing else None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             _lock(path)
@@ -295,6 +378,23 @@ class JsonlLog:
         except OSError as exc:
             raise UsageError(f"cannot write {path} ({exc.strerror}): choose a writable runs_dir or path") from None
         self.done = {r[key] for r in self.records}
+
+    def __enter__(self) -> JsonlLog:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, *_: object) -> None:
+        if kind is None or self._made is None or self.records:
+            return
+        _unlock(self.path)
+        self.path.unlink(missing_ok=True)
+        self.path.with_name(f".{self.path.name}.lock").unlink(missing_ok=True)
+        folder = self.path.parent
+        while folder != self._made.parent:  # only the folders it made, and only while empty (a shard beside
+            try:  # may have made its own in one of them meanwhile)
+                folder.rmdir()
+            except OSError:
+                break
+            folder = folder.parent
 
     def _open(self, head: dict[str, Any]) -> list[dict[str, Any]]:
         """The records an earlier run left (none for a new log), with the file made ready to append to."""
@@ -315,10 +415,7 @@ class JsonlLog:
         if old.get("kind") != "header":
             raise UsageError(f"{self.path} is not an hplan artifact (no header): choose another path or move it aside")
         if old.get("config_hash") != head["config_hash"]:
-            raise UsageError(
-                f"{self.path} was made with another config (hash {old.get('config_hash')} vs "
-                f"{head['config_hash']}): choose another output path, or move that file aside"
-            )
+            raise mismatch(self.path, old, head, self.fix)
         counted = _counted(old, head["expected"], head["key"])
         if counted != old:
             write_atomic(self.path, "".join(dumps(r) + "\n" for r in [counted, *records[1:]]))

@@ -239,14 +239,18 @@ def show_config(ctx: typer.Context) -> None:
 
 
 def _counting_bar(bar: Progress, description: str, total: int, label: str = "SR") -> Callable[[dict[str, Any]], None]:
-    """A progress task and the callback that advances it, showing the running success rate."""
+    """A progress task and the callback that advances it, showing the running success rate of the episodes
+    scored so far and, apart from the failed ones, those that errored (LLM calls failed: not scored)."""
     task = bar.add_task(description, total=total, status="")
-    done = {"n": 0, "ok": 0}
+    done = {"ok": 0, "failed": 0, "errored": 0}
 
     def tick(record: dict[str, Any]) -> None:
-        done["n"] += 1
-        done["ok"] += bool(record.get("goal", {}).get("success"))
-        bar.update(task, advance=1, status=f"{label} {100 * done['ok'] / done['n']:.1f}%")
+        outcome = "errored" if record.get("errored") else "ok" if record.get("goal", {}).get("success") else "failed"
+        done[outcome] += 1
+        scored = done["ok"] + done["failed"]
+        status = f"{label} {pct(done['ok'] / scored if scored else None)}%, {done['failed']} failed"
+        errored = f", [yellow]{done['errored']} errored[/]" if done["errored"] else ""
+        bar.update(task, advance=1, status=status + errored)
 
     return tick
 
@@ -299,10 +303,12 @@ def relabel(ctx: typer.Context) -> None:
 def evaluate(
     ctx: typer.Context,
     split: str = typer.Option(None, help="A split of the split file (default: eval.split)."),
-    limit: int = typer.Option(None, min=1, help="Only the first N episodes (eval.limit)."),
+    limit: int = typer.Option(None, min=1, help="Only the first N episodes (eval.limit): a run of its own, -first<N>."),
     retry_errored: bool = typer.Option(False, help="Rerun the episodes an earlier run marked errored."),
+    overwrite: bool = typer.Option(False, help="Start the run over; the earlier one is set aside whole, not deleted."),
 ) -> None:
-    """Deploy the planner on every episode of a split: episodes.jsonl and metrics.json under eval.dir."""
+    """Deploy the planner on every episode of a split: episodes.jsonl and metrics.json in the run's folder under
+    eval.dir (<planner>-<split>, -first<N> for --limit); an unfinished run resumes, a finished one is reused."""
     from hplan.stages.pipeline import eval_dir, eval_episodes
     from hplan.stages.pipeline import evaluate as run_eval
 
@@ -311,7 +317,8 @@ def evaluate(
     split = split or cfg.eval.split
     total = len(eval_episodes(cfg, split))
     with progress_bar() as bar:
-        metrics = run_eval(cfg, split, _counting_bar(bar, f"eval {split}", total), retry_errored)
+        tick, say = _counting_bar(bar, f"eval {split}", total), partial(console.print, highlight=False, soft_wrap=True)
+        metrics = run_eval(cfg, split, tick, retry_errored, overwrite, say)
     from hplan.tables import coverage
 
     console.print(metrics_table(metrics, f"eval on {split}: {_describe(cfg)}, {coverage(metrics)}"))
@@ -418,11 +425,16 @@ def tables(
         autocompletion=_table_names,
     ),
     listing: bool = typer.Option(False, "--list", help="List the registered tables and exit."),
-    out: Path = typer.Option(None, help="Where the .md, .csv and .tex files go (default: runs/tables/<llm>)."),
+    out: Path = typer.Option(None, help="Where the .md, .csv and .tex files go (default: runs/tables/<model>)."),
     seeds: str = typer.Option(None, help="table3 over these pool seeds, e.g. 0,1,2 (each seed's eval.dir)."),
+    allow_subset: bool = typer.Option(
+        False, help="Table a run over part of its split (--limit) where no whole-split run exists; the header says so."
+    ),
 ) -> None:
-    """Write the paper's tables from the eval runs (Markdown, CSV, LaTeX, each with how it was made)."""
+    """Write the paper's tables from the eval runs of whole splits (Markdown, CSV, LaTeX, each with how it was
+    made)."""
     from hplan import tables as t
+    from hplan.config import slug
     from hplan.stages.pipeline import episodes
 
     if listing:
@@ -438,9 +450,11 @@ def tables(
         tuple(Path(d) for d in dirs),
         lambda: {s: split_stats(episodes(cfg, s))["subgoals_per_episode"].drop("all").to_dict() for s in t.SPLITS},
     )
-    out = out or Path(cfg.runs_dir) / "tables" / cfg.llm.name
+    out = out or Path(cfg.runs_dir) / "tables" / slug(cfg.llm.model)
     for spec in specs:
         df, prov = spec.make(sources)
+        if not allow_subset:
+            t.refuse_subsets(prov)
         paths = t.write_table(spec.name, df, prov, out)
         console.print(f"{spec.name}: " + ", ".join(str(p) for p in paths))
         console.print(t.to_markdown(df, prov.lines()), markup=False, highlight=False)

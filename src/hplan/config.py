@@ -15,6 +15,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, get_args, get_type_hints
@@ -63,7 +64,7 @@ class ExecutorConfig:
 
 @dataclass
 class LLMConfig:
-    name: str = "offline"  # names the runs made with it (runs/eval/<name>/...)
+    name: str = "offline"  # names its response cache; the runs are named by the model (runs/eval/<model>/...)
     backend: Any = None  # the backend component (`_target_`: a backend class's from_config, `_partial_: true`)
     model: str = "offline"
     api_base: str | None = None
@@ -135,9 +136,18 @@ def default_alfred_root() -> str:
     return f"{PROJECT_ROOT}/../shared/alfred" if PROJECT_ROOT else os.path.abspath("alfred")
 
 
+def slug(text: str) -> str:
+    """`text` as one readable path component: a model name such as openai/Meta-Llama-3-8B-Instruct becomes
+    openai-Meta-Llama-3-8B-Instruct (letters, digits, `.`, `_` and `-` kept, any other run of characters one
+    `-`, at most 80 characters)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-.")[:80] or "unnamed"
+
+
 ConfigStore.instance().store(name="base_config", node=Config)
 if not OmegaConf.has_resolver("hplan_default_alfred_root"):
     OmegaConf.register_new_resolver("hplan_default_alfred_root", default_alfred_root)
+if not OmegaConf.has_resolver("hplan_slug"):
+    OmegaConf.register_new_resolver("hplan_slug", slug)
 
 
 def workspace(workdir: str | Path | None = None) -> Path:

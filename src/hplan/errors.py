@@ -29,6 +29,10 @@ class DataError(UsageError):
         return (type(self), (self.path, self.problem, self.fix))
 
 
+class RunFailed(HplanError):
+    """A run went through but has nothing to show (every episode errored): what it recorded is kept, exit 1."""
+
+
 class Interrupted(HplanError):
     """The user stopped a run (Ctrl-C); what is done is kept and the same command resumes."""
 

@@ -330,12 +330,13 @@ def hindsight_sample(d: Mapping[str, Any]) -> HindsightSample:
 
 @dataclass(frozen=True, kw_only=True)
 class Header:
-    """The first record of every JSONL artifact: what made it (the config's hash, the commit, the version),
+    """The first record of every JSONL artifact: what made it (the config and its hash, the commit, the version),
     and, once counted, how many distinct records by `key` the finished artifact holds. `split`, `planner` and
     `plan` are those of the stages that have one (eval, replay); a field left None is left out of the JSON."""
 
     stage: str
     config_hash: str = "unknown"  # "unknown": not recorded by whatever wrote it
+    config: dict[str, Any] | None = None  # the hashed config itself, so that a refusal names the keys that differ
     git_commit: str = "unknown"
     hplan_version: str = "unknown"
     split: str | None = None

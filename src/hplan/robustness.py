@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 from hplan import intervals as iv
 from hplan.config import compose
 from hplan.errors import UsageError
-from hplan.tables import Provenance, Run, load_run, write_table
+from hplan.tables import Provenance, Run, find_run, load_run, write_table
 
 RATES: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2, 0.3)
 PLANNERS: tuple[str, ...] = ("hindsight", "llm_planner", "open_loop")
@@ -61,7 +61,7 @@ def _runs(folder: Path, split: str, planners: Sequence[str]) -> dict[float, dict
     found: dict[float, dict[str, Run]] = {}
     for rate_folder in sorted(p for p in folder.glob("interact*") if p.is_dir()):
         for planner in planners:
-            if (rate_folder / f"{planner}-{split}" / "metrics.json").is_file():
+            if find_run(rate_folder, planner, split):  # a --limit run (-first<N>) where there is no whole one
                 run = load_run(rate_folder, planner, split)
                 rate = float(run.metrics["executor"]["interact_failure_prob"])
                 found.setdefault(rate, {})[planner] = replace(run, name=f"{run.name} at {rate:g}")

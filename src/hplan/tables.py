@@ -18,6 +18,7 @@ with their source) stand beside ours in columns marked paper, and every header s
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -180,8 +181,8 @@ class Provenance:
         partial = list(dict.fromkeys(r.name for r in self.runs if _is_subset(r.metrics)))
         if partial:
             out.append(
-                f"note: {', '.join(partial)} ran fewer episodes than their split holds (eval.limit or shards): "
-                "their figures are of those episodes only"
+                f"note: SUBSET RUNS: {', '.join(partial)} ran fewer episodes than their split holds (--limit), taken "
+                "as asked: their figures are of those episodes only, not of the whole split"
             )
         out += _made_before([r for r in self.runs if "ci" not in r.metrics], "intervals")
         commits = {r.metrics.get("git_commit", "unknown") for r in self.runs}
@@ -252,10 +253,42 @@ def run_name(planner: str, split: str) -> str:
     return f"{planner}-{split}"
 
 
+def _subset_runs(eval_dir: Path, planner: str, split: str) -> list[Path]:
+    """The folders of `planner`'s runs over the first N episodes of `split` (`<planner>-<split>-first<N>`, as
+    `hplan eval --limit N` names them) that hold metrics.json, the largest first."""
+    name = re.compile(rf"{re.escape(run_name(planner, split))}-first([0-9]+)")
+    runs = [
+        (int(m[1]), p)
+        for p in Path(eval_dir).glob(f"{run_name(planner, split)}-first*")
+        if (m := name.fullmatch(p.name)) and (p / "metrics.json").is_file()
+    ]
+    return [p for _, p in sorted(runs, reverse=True)]
+
+
+def find_run(eval_dir: Path, planner: str, split: str) -> Path | None:
+    """The run folder a table takes for `planner` on `split`: its whole-split run, else its largest subset run
+    (`refuse_subsets` keeps that out of a table unless asked); None for neither."""
+    whole = Path(eval_dir) / run_name(planner, split)
+    return whole if (whole / "metrics.json").is_file() else next(iter(_subset_runs(eval_dir, planner, split)), None)
+
+
+def refuse_subsets(prov: Provenance) -> None:
+    """Refuse a table that would take runs over part of their split (`hplan tables --allow-subset` asks)."""
+    partial = [r for r in prov.runs if _is_subset(r.metrics)]
+    if partial:
+        names = ", ".join(f"{r.path.parent} ({coverage(r.metrics)})" for r in partial)
+        raise UsageError(
+            f"the table would take runs over part of their split: {names}; run the whole split "
+            "(`hplan eval --split <split> planner=<planner>`, with --overwrite if it refuses the earlier run's "
+            "config), or pass --allow-subset to table them as they are (the header then says so)"
+        )
+
+
 def load_run(eval_dir: Path, planner: str, split: str) -> Run:
-    """Read `<eval_dir>/<planner>-<split>/metrics.json`; a missing or wrong one is a UsageError saying what to run."""
+    """Read the metrics.json of `find_run`'s folder; a missing or wrong one is a UsageError saying what to run."""
     name = run_name(planner, split)
-    path = Path(eval_dir) / name / "metrics.json"
+    found = find_run(eval_dir, planner, split)
+    path = (found or Path(eval_dir) / name) / "metrics.json"
     command = f"hplan eval --split {split} planner={planner}"
     make = f"run `{command}`"
     metrics = read_json(path, command)  # a newer schema_version is refused
@@ -267,7 +300,7 @@ def load_run(eval_dir: Path, planner: str, split: str) -> Run:
             f"{path} holds planner {metrics.get('planner')} on {metrics.get('split')}, "
             f"not {planner} on {split}: {make} (with --overwrite) to replace it"
         )
-    return Run(name, path, metrics, _planner_config(path.with_name("config.yaml"), make))
+    return Run(path.parent.name, path, metrics, _planner_config(path.with_name("config.yaml"), make))
 
 
 def _planner_config(path: Path, make: str) -> dict[str, Any]:
@@ -284,13 +317,13 @@ def _planner_config(path: Path, make: str) -> dict[str, Any]:
 
 
 def _planners_present(eval_dir: Path, splits: Sequence[str]) -> list[str]:
-    """Planners with a `<planner>-<split>` folder holding metrics.json, for any of `splits`."""
+    """Planners with a `<planner>-<split>` (or `-first<N>`) folder holding metrics.json, for any of `splits`."""
     found = set()
     for path in Path(eval_dir).glob("*/metrics.json"):
         name = path.parent.name
         for split in splits:
-            if not name.startswith(".") and name.endswith(f"-{split}"):
-                found.add(name[: -len(split) - 1])
+            if match := re.fullmatch(rf"([^.].*)-{re.escape(split)}(-first[0-9]+)?", name):
+                found.add(match[1])
     return sorted(found)
 
 
@@ -421,7 +454,7 @@ def table2(
         by_planner[planner] = {
             split: load_run(eval_dir, planner, split)
             for split in splits
-            if planner in planners or (eval_dir / run_name(planner, split) / "metrics.json").is_file()
+            if planner in planners or find_run(eval_dir, planner, split)
         }
     base = by_planner.get("hindsight", {})
     for planner, runs in by_planner.items():
@@ -637,7 +670,7 @@ def _runs_present(eval_dir: Path, splits: Sequence[str]) -> list[Run]:
         load_run(eval_dir, planner, split)
         for planner in _planners_present(eval_dir, splits)
         for split in splits
-        if (eval_dir / run_name(planner, split) / "metrics.json").is_file()
+        if find_run(eval_dir, planner, split)
     ]
     if not runs:
         raise UsageError(f"no eval runs under {eval_dir} for {', '.join(splits)}: run `hplan eval` first")

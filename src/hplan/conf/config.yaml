@@ -28,16 +28,18 @@ pool:                          # the few-shot pool: 20 train trajectories per ta
 
 collect:                       # the planner on the pool tasks (leave-one-out), for hindsight relabeling
   limit: null
-  dir: ${runs_dir}/collect/${llm.name}-${pool.per_type}x-seed${pool.seed}
+  dir: ${runs_dir}/collect/${hplan_slug:${llm.model}}-${pool.per_type}x-seed${pool.seed}
 
-relabel:
-  path: data/pools/hind-${llm.name}-${pool.per_type}x-seed${pool.seed}.jsonl
+relabel:                       # by the model that relabeled: an eval of another model needs its own
+  path: data/pools/hind-${hplan_slug:${llm.model}}-${pool.per_type}x-seed${pool.seed}.jsonl
 
 eval:
   split: valid_unseen
   limit: null
-  # one folder per pool draw: runs of another pool.seed are another experiment (`make table3 SEEDS=0,1,2`)
-  dir: ${runs_dir}/eval/${llm.name}/seed${pool.seed}
+  # one folder per model and pool draw: runs of another llm.model or pool.seed are another experiment
+  # (`make table3 SEEDS=0,1,2`); in it, one run folder per planner, split and episode subset
+  # (<planner>-<split>[-first<N>][-shard<i>of<n>]: hplan.stages.pipeline.eval_dir)
+  dir: ${runs_dir}/eval/${hplan_slug:${llm.model}}/seed${pool.seed}
   concurrency: 8
   shard: 0
   num_shards: 1

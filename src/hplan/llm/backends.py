@@ -16,6 +16,7 @@ import logging
 import os
 import random
 import re
+import socket
 import warnings
 from collections.abc import Callable, Sequence
 from contextvars import ContextVar
@@ -157,6 +158,11 @@ class Backend(abc.ABC):
         self.cache.put(request, completion)
         return completion
 
+    def check(self) -> None:
+        """Refuse, before a run writes its first record, what would stop its first call (nothing, for a backend
+        that needs nothing outside this process)."""
+        return None
+
     @abc.abstractmethod
     async def _answer(self, request: Request) -> Completion:
         """The completion of one request (no cache); raises `LLMCallFailed` or `BudgetExceeded`."""
@@ -223,6 +229,23 @@ class LiteLLMBackend(Backend):
             return await self._call_with_retries(request)
 
     label = "litellm"
+
+    def check(self) -> None:
+        """A budget needs a price for the model, a provider its key, and an api_base a server that answers."""
+        self._check_budget(self.model)
+        self._check_key(self.model)
+        if not self.api_base:
+            return
+        url = urlparse(self.api_base)
+        try:
+            port = url.port or (443 if url.scheme == "https" else 80)
+            socket.create_connection((url.hostname or "", port), timeout=min(self.timeout_s, 10.0)).close()
+        except (OSError, ValueError) as exc:
+            why = getattr(exc, "strerror", None) or exc
+            raise UsageError(
+                f"cannot reach llm.api_base={redact(self.api_base)} ({why}): start the server there, or point "
+                "llm.api_base at the one that serves the model"
+            ) from None
 
     @classmethod
     def from_config(cls, llm: Any, cache: ResponseCache | None, encoder: Callable[[], Any]) -> LiteLLMBackend:

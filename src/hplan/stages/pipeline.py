@@ -1,10 +1,12 @@
 """The pipeline's stages, each a function of the config that reads and writes files:
 
 pool (data/pools/gt-*.jsonl) -> collect (runs/collect/<...>/rollouts.jsonl) -> relabel (data/pools/hind-*.jsonl)
--> eval (runs/eval/<llm>/<planner>-<split>/episodes.jsonl + metrics.json).
+-> eval (runs/eval/<model>/seed<N>/<planner>-<split>[-first<N>][-shard<i>of<n>]/episodes.jsonl + metrics.json).
 
-Every JSONL artifact starts with a header holding the hash of the config that made it; a stage resumes an
-artifact of the same config where it stopped and refuses one of another config.
+Every JSONL artifact starts with a header holding the config that made it and its hash; a stage resumes an
+artifact of the same config where it stopped and refuses one of another config, naming the keys that differ.
+Everything a stage needs (its pools, its model, the LLM's key, price and endpoint) is checked before its first
+record, and a stage that cannot start leaves nothing behind.
 """
 
 from __future__ import annotations
@@ -27,15 +29,17 @@ from hplan.artifacts import (
     git_commit,
     git_dirty,
     header,
+    mismatch,
     read_json,
     read_jsonl,
     run_folder,
+    set_aside,
     write_json,
     write_jsonl,
 )
 from hplan.config import build, check_at_most
 from hplan.env import Environment
-from hplan.errors import Interrupted, UsageError
+from hplan.errors import Interrupted, RunFailed, UsageError
 from hplan.evidence import evidence
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
 from hplan.llm.client import LLM
@@ -103,11 +107,11 @@ def make_pool(cfg: DictConfig) -> Path:
     path = Path(cfg.pool.path)
     head = header("pool", _node(cfg, "pool.per_type", "pool.seed", "executor", "data.split_file"))
     chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)
-    log = JsonlLog(path, head, expected=len(chosen))
     env = environment(cfg)
-    for e in chosen:
-        if e.id not in log.done:
-            log.append(sample_record(e, env).to_dict())
+    with JsonlLog(path, head, expected=len(chosen)) as log:
+        for e in chosen:
+            if e.id not in log.done:
+                log.append(sample_record(e, env).to_dict())
     return path
 
 
@@ -149,6 +153,13 @@ def context(cfg: DictConfig, models: Models, planner: Planner, leave_out: bool) 
     if not planner.uses_examples:
         return Context()
     return Context(models.llm, models.mapper, library(cfg, models, planner.uses_hindsight), leave_out)
+
+
+def ready(llm: LLM | None) -> None:
+    """What the first LLM call needs (a price for a budget, a key, a reachable endpoint), checked before a
+    stage with work to do writes its first record; nothing without an LLM."""
+    if llm is not None:
+        llm.backend.check()
 
 
 def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planner, ctx: Context, tick: Tick) -> None:
@@ -199,10 +210,13 @@ def collect(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
         raise UsageError(f"collect runs the Hindsight Planner or an ablation of it, not planner={cfg.planner.name}")
     ccfg = OmegaConf.merge(cfg, {"planner": {"hindsight": False, "name": "collect"}})
     out = Path(cfg.collect.dir) / "rollouts.jsonl"
-    log = JsonlLog(out, header("collect", _node(ccfg, *RESULT_KEYS)), expected=len(todo))
     planner = build(ccfg.planner, "planner")
     ctx = context(cfg, Models(cfg), planner, leave_out=True)
-    run_all(ccfg, [e for e in todo if e.id not in log.done], log, planner, ctx, tick)
+    with JsonlLog(out, header("collect", _node(ccfg, *RESULT_KEYS)), expected=len(todo)) as log:
+        left = [e for e in todo if e.id not in log.done]
+        if left:
+            ready(ctx.llm)
+        run_all(ccfg, left, log, planner, ctx, tick)
     return out
 
 
@@ -220,30 +234,37 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
     models = Models(cfg)
     env = environment(cfg)
     out = Path(cfg.relabel.path)
-    log = JsonlLog(
-        out,
-        header("relabel", _node(cfg, *RESULT_KEYS, "collect.limit")),
-        expected=2 * sum(not r.errored for r in rollouts),
-        key="id",
-    )
-    for r in rollouts:
-        if r.episode_id + "#hindsight" in log.done or r.errored:
-            continue
-        episode = train[r.episode_id]
-        job = hindsight.relabel(models.llm, models.mapper, by_task[r.episode_id], r, episode, env)
-        log.append(*(sample.to_dict() for sample in asyncio.run(job)))  # its two records whole or neither
-        tick(r.to_dict())
+    head = header("relabel", _node(cfg, *RESULT_KEYS, "collect.limit"))
+    with JsonlLog(out, head, expected=2 * sum(not r.errored for r in rollouts), key="id") as log:
+        todo = [r for r in rollouts if r.episode_id + "#hindsight" not in log.done and not r.errored]
+        if todo:
+            ready(models.llm)
+        for r in todo:
+            episode = train[r.episode_id]
+            job = hindsight.relabel(models.llm, models.mapper, by_task[r.episode_id], r, episode, env)
+            log.append(*(sample.to_dict() for sample in asyncio.run(job)))  # its two records whole or neither
+            tick(r.to_dict())
     return out
 
 
 # --- eval --------------------------------------------------------------------------------------------
 
 
-def eval_dir(cfg: DictConfig, split: str) -> Path:
-    name = f"{cfg.planner.name}-{split}"
+def eval_subset(cfg: DictConfig, split: str) -> list[str]:
+    """The episodes of `split` a run owns, in the words its folder name and header carry: `first<N>` where
+    eval.limit leaves part of the split out, `shard<i>of<n>` for a shard; none for the whole split."""
+    total = len(episodes(cfg, split))
+    first = min(cfg.eval.limit or total, total)
+    words = [f"first{first}"] if first < total else []
     if cfg.eval.num_shards > 1:
-        name += f"-shard{cfg.eval.shard}of{cfg.eval.num_shards}"
-    return Path(cfg.eval.dir) / name
+        words.append(f"shard{cfg.eval.shard}of{cfg.eval.num_shards}")
+    return words
+
+
+def eval_dir(cfg: DictConfig, split: str) -> Path:
+    """A run's folder: `<planner>-<split>` and its subset (`-first5`, `-shard0of4`) under eval.dir (one per model
+    and pool seed), so that runs over other episodes never share files."""
+    return Path(cfg.eval.dir) / "-".join([cfg.planner.name, split, *eval_subset(cfg, split)])
 
 
 def eval_episodes(cfg: DictConfig, split: str) -> list[Episode]:
@@ -255,30 +276,53 @@ def eval_episodes(cfg: DictConfig, split: str) -> list[Episode]:
 
 
 def eval_header(cfg: DictConfig, split: str) -> dict[str, Any]:
+    """A run's identity: the config its results depend on, with its split and episode subset."""
     keys = [*RESULT_KEYS]
     if build(cfg.planner, "planner").uses_hindsight:
         keys += ["collect.limit", "relabel.require_replay"]  # what the hindsight pool was made from
-    return header("eval", _node(cfg, *keys), split=split, planner=cfg.planner.name)
+    subset = {"eval.split": split, "eval.episodes": "-".join(eval_subset(cfg, split)) or "all"}
+    return header("eval", OmegaConf.merge(_node(cfg, *keys), subset), split=split, planner=cfg.planner.name)
 
 
-def evaluate(cfg: DictConfig, split: str, tick: Tick = lambda r: None, retry_errored: bool = False) -> dict[str, Any]:
-    """Deploy the planner on the episodes of `split` (or the first eval.limit); episodes.jsonl + metrics.json."""
+# What to do when a run folder holds a run of another config.
+START_OVER = "pass --overwrite to start this run over (the earlier one is set aside whole), or give it another eval.dir"
+
+
+def evaluate(
+    cfg: DictConfig,
+    split: str,
+    tick: Tick = lambda r: None,
+    retry_errored: bool = False,
+    overwrite: bool = False,
+    say: Callable[[str], None] = lambda line: None,
+) -> dict[str, Any]:
+    """Deploy the planner on the episodes of `split` this run owns (`eval_episodes`): episodes.jsonl,
+    metrics.json and manifest.json in its folder (`eval_dir`). A finished run is reused and a stopped one
+    resumed; with `overwrite` the earlier run is set aside whole (`say` is told where) and this one starts over.
+    Everything the run needs is checked before it writes anything."""
     eps = eval_episodes(cfg, split)
     out = eval_dir(cfg, split)
     head = eval_header(cfg, split)
-    log = JsonlLog(out / "episodes.jsonl", head, expected=len(eps))
-    have = latest(parse(EpisodeRecord.from_dict, log.records, log.path))
-    done = {i for i, r in have.items() if not (retry_errored and r.errored)}
-    for r in have.values():
-        tick(r.to_dict())
     models = Models(cfg)
     planner = build(cfg.planner, "planner")
     ctx = context(cfg, models, planner, leave_out=False)
-    started = time.time()
-    run_all(cfg, [e for e in eps if e.id not in done], log, planner, ctx, tick)
+    if overwrite and out.exists():
+        ready(ctx.llm)  # it starts over: check that it can before the earlier run moves
+        say(f"the earlier run {out} is set aside, whole, in {set_aside(out, out / 'episodes.jsonl')}")
+    with JsonlLog(out / "episodes.jsonl", head, expected=len(eps), fix=START_OVER) as log:
+        have = latest(parse(EpisodeRecord.from_dict, log.records, log.path))
+        done = {i for i, r in have.items() if not (retry_errored and r.errored)}
+        for r in have.values():
+            tick(r.to_dict())
+        todo = [e for e in eps if e.id not in done]
+        if todo:
+            ready(ctx.llm)
+        started = time.time()
+        run_all(cfg, todo, log, planner, ctx, tick)
     order = {e.id: i for i, e in enumerate(eps)}
     have = latest(parse(EpisodeRecord.from_dict, log.records, log.path))
     records = sorted((r for i, r in have.items() if i in order), key=lambda r: order[r.episode_id])
+    scored(records, out)
     totals = models.totals()
     # what the LLM layer absorbed in this run (always 0 with the offline backend)
     faults = {"retries": totals.retries if totals else 0, "failed_calls": totals.failures if totals else 0}
@@ -289,22 +333,33 @@ def evaluate(cfg: DictConfig, split: str, tick: Tick = lambda r: None, retry_err
     return metrics
 
 
+def scored(records: list[EpisodeRecord], run: Path) -> None:
+    """Refuse a run in which every episode errored: there is nothing to score (its records are kept)."""
+    if records and all(r.errored for r in records):
+        raise RunFailed(
+            f"every episode of {run} errored ({len(records)} in all), so nothing was scored and no metrics were "
+            f"written (the first: {records[0].error}): make the LLM answer, then rerun with --retry-errored"
+        )
+
+
 def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
     """Join the eval.num_shards shard runs of `split` into one run, checking that they share one config and
     that every episode is there exactly once."""
     n = cfg.eval.num_shards
     if n < 2:
         raise UsageError("nothing to merge: set eval.num_shards to the number of shards the runs used")
-    head = eval_header(cfg, split)
+    whole = OmegaConf.merge(cfg, {"eval": {"num_shards": 1, "shard": 0}})
+    head = eval_header(whole, split)
     records: list[EpisodeRecord] = []
     faults: list[dict[str, int]] = []
     walls = 0.0
     for i in range(n):
-        shard = eval_dir(OmegaConf.merge(cfg, {"eval": {"shard": i}}), split)
+        one = OmegaConf.merge(cfg, {"eval": {"shard": i}})
+        shard = eval_dir(one, split)
         path = shard / "episodes.jsonl"
         rows = read_jsonl(path)
-        if not rows or rows[0].get("config_hash") != head["config_hash"]:
-            raise UsageError(f"{path} was made with another config or is empty: rerun shard {i} with this config")
+        if rows[0].get("config_hash") != (want := eval_header(one, split))["config_hash"]:
+            raise mismatch(path, rows[0], want, f"rerun shard {i} with this config")
         records += latest(parse(EpisodeRecord.from_dict, rows[1:], path)).values()
         make = f"hplan eval eval.shard={i}"
         if (shard / "metrics.json").is_file():
@@ -322,7 +377,8 @@ def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
         )
     order = {e: i for i, e in enumerate(wanted)}
     records.sort(key=lambda r: order[r.episode_id])
-    out = eval_dir(OmegaConf.merge(cfg, {"eval": {"num_shards": 1, "shard": 0}}), split)
+    out = eval_dir(whole, split)
+    scored(records, out)
     with run_folder(out, cfg, overwrite=True) as tmp:
         write_jsonl(tmp / "episodes.jsonl", [head, *(r.to_dict() for r in records)])
         faults_sum = {k: sum(f.get(k, 0) for f in faults) for k in ("retries", "failed_calls")}

@@ -71,24 +71,25 @@ def run_replay(
     overwrite: bool = False,
     on_episode: Callable[[dict[str, Any]], None] = lambda record: None,
 ) -> dict[str, Any]:
-    """Replay `episodes`, write episodes.jsonl and metrics.json into `out_dir`, return the metrics."""
+    """Replay `episodes`, write episodes.jsonl and metrics.json into `out_dir`, return the metrics. An existing
+    `out_dir` is refused before any episode runs (unless `overwrite`)."""
     if plan not in PLANS:
         raise UsageError(f"unknown plan {plan!r}: choose one of {', '.join(PLANS)}")
     env = environment(cfg)
-    records = []
-    for episode in episodes:
-        records.append(replay_episode(episode, env, plan))
-        on_episode(records[-1])
-    metrics = {
-        "stage": "replay",
-        "plan": plan,
-        "split": episodes[0].trial.split,
-        "executor": dict(cfg.executor),
-        **summarize([score(r) for r in records]),
-        "failure_causes": failure_causes(records),
-        "failed_episodes": sum(1 for r in records if not r["goal"]["success"]),
-    }
     with run_folder(out_dir, cfg, overwrite) as tmp:
+        records = []
+        for episode in episodes:
+            records.append(replay_episode(episode, env, plan))
+            on_episode(records[-1])
+        metrics = {
+            "stage": "replay",
+            "plan": plan,
+            "split": episodes[0].trial.split,
+            "executor": dict(cfg.executor),
+            **summarize([score(r) for r in records]),
+            "failure_causes": failure_causes(records),
+            "failed_episodes": sum(1 for r in records if not r["goal"]["success"]),
+        }
         write_jsonl(tmp / "episodes.jsonl", [header("replay", cfg, plan=plan, split=metrics["split"]), *records])
         write_json(tmp / "metrics.json", metrics)
     return metrics
