@@ -172,9 +172,9 @@ def test_a_damaged_middle_line_is_named_and_repair_keeps_every_good_record(tmp_p
 def test_an_eval_resumes_a_log_that_lost_its_last_newline(work, tmp_path):
     _, common = work
     args = [*common, f"eval.dir={tmp_path}"]
-    assert hplan("eval", "--limit", "2", *args).exit_code == 0
-    log = tmp_path / "hindsight-valid_unseen" / "episodes.jsonl"
-    log.write_bytes(log.read_bytes().rstrip(b"\n"))
+    assert hplan("eval", "--limit", "4", *args).exit_code == 0
+    log = tmp_path / "hindsight-valid_unseen-first4" / "episodes.jsonl"
+    log.write_bytes(b"\n".join(log.read_bytes().splitlines()[:3]))  # stopped after two records, newline lost
     result = hplan("eval", "--limit", "4", *args)
     assert result.exit_code == 0, result.output
     ids = [r["episode_id"] for r in lines(log)[1:]]
@@ -198,7 +198,7 @@ def _eval(common: list[str], eval_dir: Path, cache: Path, limit: int = 10) -> li
 
 def test_a_second_eval_on_a_run_folder_being_written_is_refused(work, tmp_path):
     _, common = work
-    log = tmp_path / "hindsight-valid_unseen" / "episodes.jsonl"
+    log = tmp_path / "hindsight-valid_unseen-first10" / "episodes.jsonl"
     JsonlLog(log, HEAD, expected=10)  # this process now writes that run
     done = subprocess.run(_eval(common, tmp_path, tmp_path / "llm.sqlite"), capture_output=True, text=True)
     assert done.returncode == 2, done.stderr
@@ -219,7 +219,7 @@ def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(wo
     for code, err in outcomes:
         assert code == 0 or (code == 2 and "is being written by another hplan run" in err), err
     assert outcomes[2][0] == 0
-    one, other = (tmp_path / name / "hindsight-valid_unseen" / "episodes.jsonl" for name in ("one", "other"))
+    one, other = (tmp_path / name / "hindsight-valid_unseen-first10" / "episodes.jsonl" for name in ("one", "other"))
     for log in (one, other):
         ids = [r["episode_id"] for r in lines(log)[1:]]
         assert len(ids) == len(set(ids)) == 10
@@ -233,7 +233,7 @@ def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(wo
 def test_deleting_the_cache_under_a_run_stops_it(work, tmp_path):
     _, common = work
     cache = tmp_path / "doomed.sqlite"
-    log = tmp_path / "hindsight-valid_unseen" / "episodes.jsonl"
+    log = tmp_path / "hindsight-valid_unseen-first60" / "episodes.jsonl"
     proc = subprocess.Popen(_eval(common, tmp_path, cache, limit=60), stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
     wait_for(proc, lambda: count_lines(log) > 2)
@@ -285,4 +285,4 @@ def test_an_eval_without_its_key_stops_at_once(work, tmp_path):
     result = runner.invoke(app, args, env={"OPENAI_API_KEY": None})
     assert result.exit_code == 2, result.output
     assert "no key for openai: set OPENAI_API_KEY" in result.output
-    assert count_lines(tmp_path / "llm_planner-valid_unseen" / "episodes.jsonl") == 1  # no episode recorded
+    assert not (tmp_path / "llm_planner-valid_unseen-first2").exists()  # checked before the run wrote anything

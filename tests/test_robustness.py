@@ -34,8 +34,9 @@ def hplan(*args: str):
     return runner.invoke(app, list(args))
 
 
-def run_dir(runs: Path, planner: str = "hindsight", split: str = "valid_unseen") -> Path:
-    return runs / "eval" / "offline" / f"{planner}-{split}"
+def run_dir(runs: Path, limit: int, planner: str = "hindsight", split: str = "valid_unseen") -> Path:
+    """The folder of a `--limit` run (`-first<limit>`) under `runs`."""
+    return runs / "eval" / "offline" / f"{planner}-{split}-first{limit}"
 
 
 def test_same_command_twice_gives_identical_files(work, tmp_path):
@@ -46,7 +47,7 @@ def test_same_command_twice_gives_identical_files(work, tmp_path):
         result = hplan("eval", "--limit", "8", *common, f"runs_dir={runs}", f"eval.dir={runs}/eval/offline",
                        f"eval.concurrency={concurrency}")  # fmt: skip
         assert result.exit_code == 0, result.output
-        outs.append(run_dir(runs))
+        outs.append(run_dir(runs, 8))
     for other in outs[1:]:
         for name in ("episodes.jsonl", "metrics.json"):
             assert (outs[0] / name).read_bytes() == (other / name).read_bytes(), name
@@ -65,7 +66,7 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(work, tmp_path)
     done = subprocess.run(_eval_cmd(common, whole, tmp_path / "whole.sqlite", limit), capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     runs, cache = tmp_path / "killed", tmp_path / "killed.sqlite"
-    log = run_dir(runs) / "episodes.jsonl"
+    log = run_dir(runs, limit) / "episodes.jsonl"
     rng = random.Random(7)
     for kill_after in (2, 9, 17):  # records written before the kill; the kill lands a random moment later
         proc = subprocess.Popen(
@@ -84,7 +85,7 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(work, tmp_path)
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
     assert len(ids) == len(set(ids)) == limit
     for name in ("episodes.jsonl", "metrics.json"):
-        assert (run_dir(runs) / name).read_bytes() == (run_dir(whole) / name).read_bytes(), name
+        assert (run_dir(runs, limit) / name).read_bytes() == (run_dir(whole, limit) / name).read_bytes(), name
     killed_cache, whole_cache = ResponseCache(cache), ResponseCache(tmp_path / "whole.sqlite")
     assert killed_cache.paid_twice() == 0, "an LLM call was answered twice"
     assert len(killed_cache) == len(whole_cache)
@@ -100,7 +101,7 @@ def recorded(work, tmp_path_factory):
     )
     assert result.exit_code == 0, result.output
     root, _ = work
-    metrics = json.loads((run_dir(runs, "llm_planner") / "metrics.json").read_text())
+    metrics = json.loads((run_dir(runs, 100, "llm_planner") / "metrics.json").read_text())
     return ResponseCache(root / "llm.sqlite").answers(), metrics
 
 
@@ -132,7 +133,8 @@ def test_a_100_episode_eval_survives_injected_faults(work, recorded, tmp_path):
         result = hplan("eval", "--limit", "100", *args)
         assert result.exit_code == 0, result.output
         counts = dict(server.counts)
-    metrics = json.loads((runs / "eval" / "llm_planner-valid_unseen" / "metrics.json").read_text())
+    run = runs / "eval" / "llm_planner-valid_unseen-first100"
+    metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["episodes"] + metrics["errored"] == 100
     assert metrics["parse_failures"] > 0  # the wrong-format replies, kept with their raw text
     assert counts["429"] and counts["500"] and counts["reset"] and counts["malformed"]
@@ -152,7 +154,7 @@ def test_a_100_episode_eval_survives_injected_faults(work, recorded, tmp_path):
                 *_remote(common, server.base_url, runs, "planner=llm_planner", "llm.concurrency=16"),
             )
         assert again.exit_code == 0, again.output
-        assert json.loads((runs / "eval" / "llm_planner-valid_unseen" / "metrics.json").read_text())["errored"] == 0
+        assert json.loads((run / "metrics.json").read_text())["errored"] == 0
 
 
 @pytest.mark.slow
@@ -165,7 +167,7 @@ def test_budget_guard_stops_and_a_bigger_budget_finishes(work, tmp_path):
                 "planner=llm_planner"]  # fmt: skip
         stopped = hplan("eval", "--limit", "6", *args, "llm.max_cost_usd=0.00001")
         assert stopped.exit_code == 1 and "budget" in stopped.output and "resume with" in stopped.output
-        log = runs / "eval" / "llm_planner-valid_unseen" / "episodes.jsonl"
+        log = runs / "eval" / "llm_planner-valid_unseen-first6" / "episodes.jsonl"
         assert len(log.read_text().splitlines()) - 1 < 6
         finished = hplan("eval", "--limit", "6", *args, "llm.max_cost_usd=100")
         assert finished.exit_code == 0, finished.output
@@ -183,11 +185,11 @@ def test_shards_merge_into_the_whole_run(work, tmp_path):
     merged = hplan("merge", *common, f"eval.dir={sharded}", "eval.limit=9", "eval.num_shards=3")
     assert merged.exit_code == 0, merged.output
     for name in ("episodes.jsonl", "metrics.json"):
-        a = (whole / "hindsight-valid_unseen" / name).read_text()
-        b = (sharded / "hindsight-valid_unseen" / name).read_text()
+        a = (whole / "hindsight-valid_unseen-first9" / name).read_text()
+        b = (sharded / "hindsight-valid_unseen-first9" / name).read_text()
         assert a == b, name
-    (sharded / "hindsight-valid_unseen-shard1of3" / "episodes.jsonl").write_text(
-        (sharded / "hindsight-valid_unseen-shard1of3" / "episodes.jsonl").read_text().splitlines()[0] + "\n"
+    (sharded / "hindsight-valid_unseen-first9-shard1of3" / "episodes.jsonl").write_text(
+        (sharded / "hindsight-valid_unseen-first9-shard1of3" / "episodes.jsonl").read_text().splitlines()[0] + "\n"
     )
     broken = hplan("merge", *common, f"eval.dir={sharded}", "eval.limit=9", "eval.num_shards=3")
     assert broken.exit_code == 2 and "shard1of3/episodes.jsonl is incomplete (0 of 3 records)" in broken.output
@@ -203,7 +205,7 @@ def test_joblib_sweep_over_two_shards(work, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     merged = hplan("merge", *common, f"eval.dir={out}", "eval.limit=6", "eval.num_shards=2")
     assert merged.exit_code == 0, merged.output
-    assert json.loads((out / "hindsight-valid_unseen" / "metrics.json").read_text())["episodes"] == 6
+    assert json.loads((out / "hindsight-valid_unseen-first6" / "metrics.json").read_text())["episodes"] == 6
 
 
 # --- bad input ---------------------------------------------------------------------------------------
@@ -260,7 +262,7 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(work, tmp_path):
     _, common = work
     runs = tmp_path / "interrupted"
     cmd = _eval_cmd(common, runs, tmp_path / "c.sqlite", 40)
-    log = run_dir(runs) / "episodes.jsonl"
+    log = run_dir(runs, 40) / "episodes.jsonl"
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     while proc.poll() is None and (not log.exists() or len(log.read_text().splitlines()) <= 3):
         time.sleep(0.02)
@@ -270,7 +272,7 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(work, tmp_path):
     assert "Ctrl-C" in err and "resume with: hplan eval" in err
     lines = log.read_text().splitlines()
     assert all(json.loads(x) for x in lines) and 3 <= len(lines) - 1 < 40  # whole records only
-    assert not (run_dir(runs) / "metrics.json").exists()
+    assert not (run_dir(runs, 40) / "metrics.json").exists()
     resumed = subprocess.run(cmd, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]

@@ -77,4 +77,4 @@ def test_run_grid_runs_each_planner_at_each_rate(alfred_root, cache_dir, tmp_pat
     assert seen[0][2] >= seen[1][2]
     df, _ = robustness.table(folder, "valid_seen", planners=("oracle",))
     assert list(df.index) == ["0", "0.5"] and isinstance(df, pd.DataFrame)
-    assert (folder / "interact0.5" / "oracle-valid_seen" / "episodes.jsonl").is_file()
+    assert (folder / "interact0.5" / "oracle-valid_seen-first4" / "episodes.jsonl").is_file()

@@ -32,11 +32,13 @@ def test_smoke_experiment_runs_end_to_end(alfred_root, cache_dir, tmp_path):
             assert result.exit_code == 0, result.output
             assert "offline in-context backend (no LLM)" in result.output
     metrics = json.loads(
-        (tmp_path / "runs" / "eval" / "offline" / "seed0" / "hindsight-valid_seen" / "metrics.json").read_text()
+        (tmp_path / "runs" / "eval" / "offline" / "seed0" / "hindsight-valid_seen-first20" / "metrics.json").read_text()
     )
     assert metrics["episodes"] == 20 and metrics["llm"]["backend"] == "offline"
     assert metrics["llm_calls"]["per_episode_mean"]["adapter"] > 0
-    result = runner.invoke(app, ["tables", "--table", "table3", "--table", "table5", *common])
+    refused = runner.invoke(app, ["tables", "--table", "table3", *common])
+    assert refused.exit_code == 2 and "--allow-subset" in refused.output  # 20 episodes a split: a subset
+    result = runner.invoke(app, ["tables", "--table", "table3", "--table", "table5", "--allow-subset", *common])
     assert result.exit_code == 0, result.output
     table = (tmp_path / "runs" / "tables" / "offline" / "table3.md").read_text()
     assert "offline in-context backend (no LLM)" in table and "w/o Adapter" in table

@@ -446,7 +446,7 @@ def test_a_run_over_part_of_its_split_says_so(tmp_path):
         write_records_run(tmp_path / "part", planner, "valid_unseen", BASE)
     text = str(tables.table3(tmp_path / "part")[1])
     assert "run hindsight-valid_seen: planner hindsight, split valid_seen, 60 of 820 episodes" in text
-    assert "note: hindsight-valid_seen ran fewer episodes than their split holds" in text
+    assert "note: SUBSET RUNS: hindsight-valid_seen ran fewer episodes than their split holds" in text
     assert "90 of" not in text
 
 
