@@ -22,7 +22,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from hplan.alfred.dataset import Episode, config_episodes
+from hplan.alfred.dataset import Episode, config_episodes, split_entries
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.artifacts import (
     JsonlLog,
@@ -253,7 +253,7 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
 def eval_subset(cfg: DictConfig, split: str) -> list[str]:
     """The episodes of `split` a run owns, in the words its folder name and header carry: `first<N>` where
     eval.limit leaves part of the split out, `shard<i>of<n>` for a shard; none for the whole split."""
-    total = len(episodes(cfg, split))
+    total = len(split_entries(Path(cfg.data.root), cfg.data.split_file, split, cfg.data.max_file_mb))  # one each
     first = min(cfg.eval.limit or total, total)
     words = [f"first{first}"] if first < total else []
     if cfg.eval.num_shards > 1:
