@@ -266,11 +266,8 @@ def repair_jsonl(path: Path) -> tuple[int, list[int], Path | None]:
 def free_name(path: Path, suffix: str) -> Path:
     """The first name beside `path` not taken of `<name><suffix>`, `<name><suffix>1`, `<name><suffix>2`, ...:
     where an original is put aside, never over another."""
-    for n in itertools.count():
-        aside = path.with_name(f"{path.name}{suffix}{n or ''}")
-        if not aside.exists():
-            return aside
-    raise AssertionError("unreachable")
+    names = (path.with_name(f"{path.name}{suffix}{n or ''}") for n in itertools.count())
+    return next(name for name in names if not name.exists())
 
 
 def set_aside(folder: Path, log: Path) -> Path:
@@ -284,11 +281,17 @@ def set_aside(folder: Path, log: Path) -> Path:
     return aside
 
 
+def refuse_existing(final: Path, overwrite: bool) -> None:
+    """Refuse to replace an existing run folder unless `overwrite`: a stage calls it before its work, too, so
+    that a run which would be refused at the end is refused before it starts."""
+    if final.exists() and not overwrite:
+        raise UsageError(f"{final} exists already: pass --name to make another run, or --overwrite to replace it")
+
+
 @contextmanager
 def run_folder(final: Path, cfg: DictConfig, overwrite: bool = False):
     """Yield a temporary folder to fill; on success it becomes `final` (with the resolved config beside)."""
-    if final.exists() and not overwrite:
-        raise UsageError(f"{final} exists already: pass --name to make another run, or --overwrite to replace it")
+    refuse_existing(final, overwrite)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.tmp"))

@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 from hplan.alfred.dataset import Episode, Trial
 from hplan.alfred.metrics import EpisodeScore, summarize
 from hplan.alfred.rollout import STOP, Subgoal
-from hplan.artifacts import header, run_folder, write_json, write_jsonl
+from hplan.artifacts import header, refuse_existing, run_folder, write_json, write_jsonl
 from hplan.env import Environment, run_subgoals
 from hplan.errors import UsageError
 from hplan.stages.pipeline import environment
@@ -75,21 +75,22 @@ def run_replay(
     `out_dir` is refused before any episode runs (unless `overwrite`)."""
     if plan not in PLANS:
         raise UsageError(f"unknown plan {plan!r}: choose one of {', '.join(PLANS)}")
+    refuse_existing(out_dir, overwrite)
     env = environment(cfg)
+    records = []
+    for episode in episodes:
+        records.append(replay_episode(episode, env, plan))
+        on_episode(records[-1])
+    metrics = {
+        "stage": "replay",
+        "plan": plan,
+        "split": episodes[0].trial.split,
+        "executor": dict(cfg.executor),
+        **summarize([score(r) for r in records]),
+        "failure_causes": failure_causes(records),
+        "failed_episodes": sum(1 for r in records if not r["goal"]["success"]),
+    }
     with run_folder(out_dir, cfg, overwrite) as tmp:
-        records = []
-        for episode in episodes:
-            records.append(replay_episode(episode, env, plan))
-            on_episode(records[-1])
-        metrics = {
-            "stage": "replay",
-            "plan": plan,
-            "split": episodes[0].trial.split,
-            "executor": dict(cfg.executor),
-            **summarize([score(r) for r in records]),
-            "failure_causes": failure_causes(records),
-            "failed_episodes": sum(1 for r in records if not r["goal"]["success"]),
-        }
         write_jsonl(tmp / "episodes.jsonl", [header("replay", cfg, plan=plan, split=metrics["split"]), *records])
         write_json(tmp / "metrics.json", metrics)
     return metrics
