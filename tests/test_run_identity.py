@@ -33,8 +33,10 @@ def ok(result) -> str:
 
 
 def refused(result, code: int = 2) -> str:
-    assert result.exit_code == code, result.output
-    assert isinstance(result.exception, SystemExit) and "Traceback" not in result.output  # one message, no traceback
+    """The one error line of a command the CLI ended with `code` (an exception it did not map would be
+    `result.exception` itself, not SystemExit), its wrapping undone."""
+    assert result.exit_code == code and isinstance(result.exception, SystemExit), result.output
+    assert result.output.count("error:") == 1, result.output
     return " ".join(result.output.split())  # rich wraps long lines
 
 
@@ -217,7 +219,7 @@ def test_a_run_whose_every_episode_errored_ends_in_one_message(base, tmp_path):
     with LoopbackServer(fallback="x", faults=Faults(error_rate=1.0)) as server:
         result = hplan("eval", "--limit", "2", *base, *local(server, LOCAL, tmp_path))
     text = refused(result, code=1)
-    assert text.count("error:") == 1 and "every episode of" in text and "errored (2 in all)" in text
+    assert "every episode of" in text and "errored (2 in all)" in text
     assert "rerun with --retry-errored" in text and "SR —%, 0 failed, 2 errored" in text
     [run] = folders(tmp_path / "runs")
     kept = records(tmp_path / "runs" / "eval" / run / "episodes.jsonl")

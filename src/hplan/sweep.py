@@ -7,6 +7,7 @@ refused whole with one line and exit 2, never half-way through a sweep with Hydr
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 
@@ -53,9 +54,15 @@ def run_sweep(overrides: list[str]) -> None:
     sys.argv = ["hplan-sweep", "-m", *overrides]
     before = os.environ.get("HYDRA_FULL_ERROR")
     os.environ["HYDRA_FULL_ERROR"] = "1"
+    # Hydra points the root logger at the streams of the moment; a caller in this process (the Python API, a
+    # test's CliRunner, whose streams close) gets its own logging back
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
     try:
         _job()
     finally:
+        root.handlers[:] = handlers
+        root.setLevel(level)
         if before is None:
             del os.environ["HYDRA_FULL_ERROR"]
         else:
