@@ -188,6 +188,10 @@ def test_shards_merge_into_the_whole_run(work, tmp_path):
         a = (whole / "hindsight-valid_unseen-first9" / name).read_text()
         b = (sharded / "hindsight-valid_unseen-first9" / name).read_text()
         assert a == b, name
+    again = hplan("merge", *common, f"eval.dir={sharded}", "eval.limit=9", "eval.num_shards=3")
+    assert again.exit_code == 0, again.output  # the first merge's folder is set aside whole, not deleted
+    aside = sharded / "hindsight-valid_unseen-first9.old" / "episodes.jsonl"
+    assert aside.read_text() == (whole / "hindsight-valid_unseen-first9" / "episodes.jsonl").read_text()
     (sharded / "hindsight-valid_unseen-first9-shard1of3" / "episodes.jsonl").write_text(
         (sharded / "hindsight-valid_unseen-first9-shard1of3" / "episodes.jsonl").read_text().splitlines()[0] + "\n"
     )

@@ -290,7 +290,8 @@ def refuse_existing(final: Path, overwrite: bool) -> None:
 
 @contextmanager
 def run_folder(final: Path, cfg: DictConfig, overwrite: bool = False):
-    """Yield a temporary folder to fill; on success it becomes `final` (with the resolved config beside)."""
+    """Yield a temporary folder to fill; on success it becomes `final` (with the resolved config beside), and an
+    earlier `final` (replaced with `overwrite`) is set aside whole beside it (`<name>.old`, `.old1`, ...)."""
     refuse_existing(final, overwrite)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -302,12 +303,8 @@ def run_folder(final: Path, cfg: DictConfig, overwrite: bool = False):
         (tmp / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
         yield tmp
         if final.exists():
-            old = final.with_name(f".{final.name}.old{os.getpid()}")
-            os.replace(final, old)
-            os.replace(tmp, final)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, final)
+            os.replace(final, free_name(final, ".old"))  # the earlier run is set aside whole, never deleted
+        os.replace(tmp, final)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)

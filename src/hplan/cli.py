@@ -24,7 +24,7 @@ from hplan import __version__
 from hplan.alfred.dataset import Episode, check_split, config_episodes, read_split_file
 from hplan.alfred.stats import split_stats
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.config import compose, config_groups, workspace
+from hplan.config import compose, config_groups, slug, workspace
 from hplan.errors import HplanError, Interrupted, UsageError
 from hplan.intervals import METRICS
 from hplan.llm.backends import BudgetExceeded
@@ -434,7 +434,6 @@ def tables(
     """Write the paper's tables from the eval runs of whole splits (Markdown, CSV, LaTeX, each with how it was
     made)."""
     from hplan import tables as t
-    from hplan.config import slug
     from hplan.stages.pipeline import episodes
 
     if listing:
@@ -489,7 +488,7 @@ def robustness(
 
     folder = r.run_grid(overrides, split, done=done)
     cfg = compose(overrides)
-    paths = r.write(folder, split, Path(cfg.runs_dir) / "tables" / cfg.llm.name)
+    paths = r.write(folder, split, Path(cfg.runs_dir) / "tables" / slug(cfg.llm.model))
     console.print("robustness: " + ", ".join(str(p) for p in paths))
 
 

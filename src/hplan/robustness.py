@@ -19,7 +19,7 @@ import pandas as pd
 from omegaconf import DictConfig
 
 from hplan import intervals as iv
-from hplan.config import compose
+from hplan.config import compose, slug
 from hplan.errors import UsageError
 from hplan.tables import Provenance, Run, find_run, load_run, write_table
 
@@ -30,7 +30,7 @@ KNOB = "executor.interact_failure_prob"
 
 def root(cfg: DictConfig) -> Path:
     """Where the robustness runs of this LLM and pool go, one eval folder per rate below."""
-    return Path(cfg.runs_dir) / "robustness" / cfg.llm.name / f"seed{cfg.pool.seed}"
+    return Path(cfg.runs_dir) / "robustness" / slug(cfg.llm.model) / f"seed{cfg.pool.seed}"
 
 
 def rate_dir(cfg: DictConfig, rate: float) -> Path:
