@@ -3,10 +3,13 @@ planning step, the messages in the response cache, runs made before either was r
 
 from __future__ import annotations
 
+import base64
 import json
 import os
+import re
 import shutil
 import sqlite3
+import zlib
 from pathlib import Path
 
 import pytest
@@ -50,6 +53,13 @@ def old_copy(run: Path, dest: Path, keys: bool, cache: str | None = None) -> Pat
         config["llm"]["cache_path"] = cache
         (dest / "config.yaml").write_text(yaml.safe_dump(config))
     return dest
+
+
+def unpacked(page: str) -> str:
+    """An episode page with its packed tables of steps unpacked, as its script does."""
+    packed = re.findall(r'<div class="packed"><script type="application/octet-stream">([^<]*)</script>', page)
+    assert packed, "the page has a packed table of steps"
+    return page + "".join(zlib.decompress(base64.b64decode(p)).decode() for p in packed)
 
 
 def test_each_step_records_the_keys_of_its_calls_in_call_order_and_the_cache_their_messages(runs, base):
@@ -116,6 +126,7 @@ def test_the_report_opens_from_disk_filters_to_a_failed_episode_and_shows_its_st
         assert page.locator("#shown").text_content() == str(len(failed))
         assert page.locator("#episodes tbody tr:not([hidden])").count() == len(failed)
         page.locator("#episodes tbody tr:not([hidden]) td:nth-child(5) a").first.click()
+        page.wait_for_selector("body[data-unpacked]", state="attached")  # its tables of steps, unpacked
         episode_id = page.locator("h1").text_content()
         assert episode_id in set(failed["episode_id"])
         section = page.locator("#r0")
@@ -143,7 +154,7 @@ def test_a_run_made_before_request_keys_were_recorded_is_shown_without_prompts(r
     assert result.exit_code == 0, result.output
     assert "no request keys in its records" in result.output
     page = next((out / "episodes").glob("*.html")).read_text()
-    assert "hold no request keys" in page and "showCalls(this)" not in page
+    assert "hold no request keys" in page and "showCalls(this)" not in unpacked(page)
 
 
 def test_the_report_replaces_an_earlier_report_and_refuses_any_other_folder(runs, tmp_path):

@@ -87,6 +87,9 @@ class Candidate:
     rollout: list[str]
     value: float
 
+    def as_dict(self) -> dict[str, Any]:
+        return {"rollout": self.rollout, "value": self.value}  # not dataclasses.asdict: its deep copy is slow
+
 
 @dataclass(frozen=True, kw_only=True)
 class PlanningStep:
@@ -110,7 +113,7 @@ class PlanningStep:
         out: dict[str, Any] = {k: getattr(self, k) for k in ("choice", "success", "feedback", "cause", "steps")}
         if self.search is not None:
             out["adapter"] = self.adapter.as_dict() if self.adapter else None
-            out["search"] = [[asdict(c) for c in depth] for depth in self.search]
+            out["search"] = [[c.as_dict() for c in depth] for depth in self.search]
         if self.plan is not None:
             out["plan"] = list(self.plan)
         if self.requests:

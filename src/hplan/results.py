@@ -28,7 +28,6 @@ Both refuse a folder that is no eval run and an artifact of a newer schema_versi
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -121,7 +120,7 @@ def steps(records: Iterable[EpisodeRecord]) -> pd.DataFrame:
             "episode_id": r.episode_id,
             "step": i,
             "adapter": s.adapter.as_dict() if s.adapter else None,
-            "search": None if s.search is None else [[asdict(c) for c in depth] for depth in s.search],
+            "search": None if s.search is None else [[c.as_dict() for c in depth] for depth in s.search],
             "plan": s.plan,
             "choice": s.choice,
             "success": s.success,

@@ -77,6 +77,16 @@ class Exchange:
     texts: list[str]
 
 
+@dataclass(frozen=True)
+class Recorded:
+    """Recorded requests as the cache stores them (`ResponseCache.recorded`): by key, the messages as
+    (role, [paragraph id, ...]) (None where not recorded) and the answers; each paragraph's line ids; each line."""
+
+    calls: dict[str, tuple[list[tuple[str, list[int]]] | None, list[str]]]
+    paragraphs: dict[int, list[int]]
+    lines: dict[int, str]
+
+
 class CacheLost(HplanError):
     """The cache file was deleted or replaced under a running process: what it writes would be lost."""
 
@@ -241,30 +251,36 @@ class ResponseCache:
         refs = [[role, [paragraph_id(p) for p in content.split(PARAGRAPH)]] for role, content in messages]
         return json.dumps(refs, separators=(",", ":")), new
 
-    def exchanges(self, keys: Iterable[str]) -> dict[str, Exchange]:
-        """The recorded requests named by `keys` (a key not recorded is left out): their answers, and their
-        messages where this hplan stored them (a cache made before it did holds answers only)."""
+    def recorded(self, keys: Iterable[str]) -> Recorded:
+        """The recorded requests named by `keys` (a key not recorded is left out) as the cache stores them: their
+        answers, their messages as paragraph ids where this hplan stored them (a cache made before it did holds
+        answers only), those paragraphs as line ids, and those lines."""
         with self._guard():
             with_messages = "messages" in _columns(self._db)
             column = "messages" if with_messages else "NULL"
-            rows = {
-                key: (json.loads(texts), None if refs is None else json.loads(refs))
+            calls = {
+                key: (None if refs is None else [(role, ids) for role, ids in json.loads(refs)], json.loads(texts))
                 for key, texts, refs in self._rows(f"SELECT key, texts, {column} FROM responses WHERE key IN", keys)
             }
-            paragraph_ids = {i for _, refs in rows.values() for _, ids in refs or () for i in ids}
+            paragraph_ids = {i for refs, _ in calls.values() for _, ids in refs or () for i in ids}
             paragraphs = {
                 i: json.loads(lines)
                 for i, lines in self._rows("SELECT id, lines FROM paragraphs WHERE id IN", paragraph_ids)
             }
             line_ids = {i for ids in paragraphs.values() for i in ids}
             lines = dict(self._rows("SELECT id, text FROM lines WHERE id IN", line_ids))
-        text = {i: "\n".join(lines[j] for j in ids) for i, ids in paragraphs.items()}
+        return Recorded(calls, paragraphs, lines)
+
+    def exchanges(self, keys: Iterable[str]) -> dict[str, Exchange]:
+        """The recorded requests named by `keys` (a key not recorded is left out), their messages as text."""
+        found = self.recorded(keys)
+        text = {i: "\n".join(found.lines[j] for j in ids) for i, ids in found.paragraphs.items()}
         return {
             key: Exchange(
                 None if refs is None else tuple((role, PARAGRAPH.join(text[i] for i in ids)) for role, ids in refs),
                 answers,
             )
-            for key, (answers, refs) in rows.items()
+            for key, (refs, answers) in found.calls.items()
         }
 
     def _rows(self, select: str, values: Iterable[Any]) -> list[tuple]:

@@ -9,10 +9,12 @@ the instruction, each planning step (the Adapter's prediction against the truth,
 values and the choice, the executed sub-goal and the executor's feedback), the final goal conditions, and the
 exact prompts and replies of each step, looked up in the run's response cache by the step's request keys.
 
-The prompts are what makes a report large (about 100 calls of some 4 kB an episode), so each page carries its
-runs' calls compressed: their paragraphs once each (the examples repeat in every call) and deflated, base64 in
-the page, unpacked by the browser (`DecompressionStream`) when a step's calls are opened. Runs are read through
-`hplan.results`; the cache is opened read-only and never changed."""
+The prompts are what makes a report large (about 100 calls of some 4 kB an episode, the same retrieved examples
+and role texts in every episode of every run), so their lines are written once for the whole report, in
+`lines.js`, and a page names them by index: each run's calls of an episode as their paragraphs (once each) of
+line indices, deflated and base64 in the page, unpacked by the browser (`DecompressionStream`) when a step's
+calls are opened. A run's table of planning steps, repetitive HTML, is deflated the same way and unpacked when
+the page loads. Runs are read through `hplan.results`; the cache is opened read-only and never changed."""
 
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ from hplan.alfred.vocab import TASK_TYPES
 from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
 from hplan.intervals import METRICS
-from hplan.llm.cache import PARAGRAPH, Exchange, ResponseCache
+from hplan.llm.cache import PARAGRAPH, Recorded, ResponseCache
 from hplan.planner.prompt import ROLES, role_text
 from hplan.report import plots
 from hplan.tables import Provenance, Run, llm_label
@@ -64,7 +66,8 @@ class RunData:
     episodes: pd.DataFrame
     steps: dict[str, list[dict[str, Any]]]  # episode id -> its planning steps, in order
     cache_note: str
-    exchanges: dict[str, Exchange] = field(default_factory=dict)
+    recorded: Recorded = field(default_factory=lambda: Recorded({}, {}, {}))
+    roles: dict[str, str] = field(default_factory=dict)  # request key -> the role that asked it
 
     @property
     def split(self) -> str:
@@ -179,10 +182,11 @@ def _recorded_calls(run: RunData) -> None:
         return
     cache = ResponseCache(cache_path, readonly=True)
     try:
-        run.exchanges = cache.exchanges(sorted(keys))
+        run.recorded = cache.recorded(sorted(keys))
     finally:
         cache.close()
-    run.cache_note = f"{run.label}: {len(run.exchanges)} of {len(keys)} requests found in {cache_path}"
+    run.roles = _roles(run.recorded)
+    run.cache_note = f"{run.label}: {len(run.recorded.calls)} of {len(keys)} requests found in {cache_path}"
 
 
 # --- writing ----------------------------------------------------------------------------------------------------
@@ -199,6 +203,7 @@ def _environment() -> jinja2.Environment:
     env.filters["pct"] = lambda x: "—" if x is None or x != x else f"{100 * x:.1f}"
     env.filters["interval"] = lambda ci: "" if not ci else f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
     env.filters["short"] = lambda t: plots.SHORT.get(t, t)
+    env.filters["deflate"] = _deflate
     return env
 
 
@@ -212,12 +217,13 @@ def _write(runs: list[RunData], truth: Mapping[str, Episode], out: Path) -> int:
     page_of = {episode_id: f"episodes/e{n}.html" for n, episode_id in enumerate(ids)}
     rows = {r.label: {row["episode_id"]: row for row in r.episodes.to_dict("records")} for r in runs}
     (out / "episodes").mkdir()
-    page = env.get_template("episode.html.j2")
+    page, lines = env.get_template("episode.html.j2"), Lines()
     for episode_id in ids:
-        sections = [_section(k, r, rows[r.label][episode_id], truth.get(episode_id)) for k, r in enumerate(runs)
+        sections = [_section(k, r, rows[r.label][episode_id], truth.get(episode_id), lines) for k, r in enumerate(runs)
                     if episode_id in rows[r.label]]  # fmt: skip
         html = page.render(episode_id=episode_id, episode=truth.get(episode_id), sections=sections, version=__version__)
         (out / page_of[episode_id]).write_text(html)
+    (out / "lines.js").write_text(lines.script())
     index = env.get_template("index.html.j2").render(
         runs=runs,
         created=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
@@ -343,7 +349,7 @@ def _browser(
     return out
 
 
-def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | None) -> dict[str, Any]:
+def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | None, lines: Lines) -> dict[str, Any]:
     """One run's view of one episode: its outcome, its planning steps and its calls (packed)."""
     truth = PddlArgs.of_trial(episode.trial).as_dict() if episode else {}
     steps = run.steps.get(row["episode_id"], [])
@@ -358,31 +364,64 @@ def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | No
         "truth": truth,
         "steps": steps,
         "recorded": bool(keys),
-        "calls": _pack([s["requests"] for s in steps], run.exchanges),
+        "calls": _pack([s["requests"] for s in steps], run, lines),
     }
 
 
 _ROLE_OF = {role_text(role): role for role in ROLES}  # a request's role, told by its system message
 
 
-def _pack(steps: Sequence[Sequence[str]], exchanges: Mapping[str, Exchange]) -> str:
-    """The calls of one episode for its page: JSON {"s": [[request key, ...] per step], "p": [paragraph, ...],
-    "x": {key: {"role", "m": [[role, [paragraph index, ...]], ...] or null, "r": [reply, ...]}}} (a key the
-    cache does not hold is left out of "x"), each paragraph once, deflated and base64'd."""
-    paragraphs: dict[str, int] = {}
-    calls = {}
-    for key in (k for keys in steps for k in keys if k in exchanges):
-        exchange = exchanges[key]
+class Lines:
+    """The report's lines of prompts and replies, each once, by index: `lines.js`, which every page loads."""
+
+    def __init__(self) -> None:
+        self.index: dict[str, int] = {}
+
+    def of(self, text: str) -> int:
+        return self.index.setdefault(text, len(self.index))
+
+    def script(self) -> str:
+        return f"const LINES = {json.dumps(list(self.index), ensure_ascii=False, separators=(',', ':'))};\n"
+
+
+def _roles(recorded: Recorded) -> dict[str, str]:
+    """Each recorded request's role, told by its first message (each distinct one read once)."""
+    by_first: dict[tuple[int, ...], str] = {}
+    out = {}
+    for key, (refs, _) in recorded.calls.items():
+        first = tuple(refs[0][1]) if refs else ()
+        if first not in by_first:
+            text = PARAGRAPH.join("\n".join(recorded.lines[j] for j in recorded.paragraphs[i]) for i in first)
+            by_first[first] = _ROLE_OF.get(text, "unknown")
+        out[key] = by_first[first]
+    return out
+
+
+def _pack(steps: Sequence[Sequence[str]], run: RunData, lines: Lines) -> str:
+    """The calls of one run's episode for its page: JSON {"p": [[line index, ...] per paragraph], "s": [[call,
+    ...] per step]}, a call [its request key's first 12 characters, role, [[role, [paragraph index, ...]], ...]
+    or null where the cache holds no messages, [[line index, ...] per reply]], or its key alone where the cache
+    does not hold it; each paragraph once, deflated and base64'd."""
+    paragraphs: dict[int, int] = {}  # the cache's paragraph id -> its index in "p"
+
+    def call(key: str) -> list[Any]:
+        if key not in run.recorded.calls:
+            return [key[:12]]
+        refs, replies = run.recorded.calls[key]
         messages = None
-        if exchange.messages is not None:
-            messages = [
-                [role, [paragraphs.setdefault(p, len(paragraphs)) for p in content.split(PARAGRAPH)]]
-                for role, content in exchange.messages
-            ]
-        system = exchange.messages[0][1] if exchange.messages else ""
-        calls[key] = {"role": _ROLE_OF.get(system, "unknown"), "m": messages, "r": exchange.texts}
-    payload = json.dumps({"s": steps, "p": list(paragraphs), "x": calls}, ensure_ascii=False, separators=(",", ":"))
-    return base64.b64encode(zlib.compress(payload.encode(), 6)).decode("ascii")
+        if refs is not None:
+            messages = [[role, [paragraphs.setdefault(i, len(paragraphs)) for i in ids]] for role, ids in refs]
+        return [key[:12], run.roles[key], messages, [[lines.of(line) for line in r.split("\n")] for r in replies]]
+
+    calls = [[call(key) for key in keys] for keys in steps]
+    text = run.recorded.lines
+    coded = [[lines.of(text[j]) for j in run.recorded.paragraphs[i]] for i in paragraphs]
+    return _deflate(json.dumps({"p": coded, "s": calls}, separators=(",", ":")))
+
+
+def _deflate(text: str) -> str:
+    """`text` deflated and base64'd, for the page's script to unpack."""
+    return base64.b64encode(zlib.compress(text.encode(), 6)).decode("ascii")
 
 
 def describe(built: Built) -> list[str]:
