@@ -46,7 +46,7 @@ class PddlArgs:
         )
 
     def as_dict(self) -> dict[str, str | bool]:
-        return asdict(self)
+        return {f.name: getattr(self, f.name) for f in fields(self)}  # not asdict: its deep copy is slow
 
     def render(self) -> str:
         """The `Predict:` block of the appendix: one `key: value` line per argument, in its order."""

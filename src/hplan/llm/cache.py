@@ -67,6 +67,8 @@ PARAGRAPH = "\n\n"
 # A claim older than this is taken over even when its owner cannot be seen to have died (another host): no
 # call with its retries takes that long.
 CLAIM_TIMEOUT_S = 1800.0
+# How many values one `IN (...)` query binds: few queries, under SQLite's bound on parameters (32766 since 3.32).
+_IN_CHUNK = 30000
 
 
 @dataclass(frozen=True)
@@ -80,9 +82,10 @@ class Exchange:
 @dataclass(frozen=True)
 class Recorded:
     """Recorded requests as the cache stores them (`ResponseCache.recorded`): by key, the messages as
-    (role, [paragraph id, ...]) (None where not recorded) and the answers; each paragraph's line ids; each line."""
+    [[role, [paragraph id, ...]], ...] (None where not recorded) and the answers; each paragraph's line ids; each
+    line."""
 
-    calls: dict[str, tuple[list[tuple[str, list[int]]] | None, list[str]]]
+    calls: dict[str, tuple[list[list[Any]] | None, list[str]]]
     paragraphs: dict[int, list[int]]
     lines: dict[int, str]
 
@@ -258,15 +261,13 @@ class ResponseCache:
         with self._guard():
             with_messages = "messages" in _columns(self._db)
             column = "messages" if with_messages else "NULL"
-            calls = {
-                key: (None if refs is None else [(role, ids) for role, ids in json.loads(refs)], json.loads(texts))
-                for key, texts, refs in self._rows(f"SELECT key, texts, {column} FROM responses WHERE key IN", keys)
-            }
-            paragraph_ids = {i for refs, _ in calls.values() for _, ids in refs or () for i in ids}
-            paragraphs = {
-                i: json.loads(lines)
-                for i, lines in self._rows("SELECT id, lines FROM paragraphs WHERE id IN", paragraph_ids)
-            }
+            rows = self._rows(f"SELECT key, texts, {column} FROM responses WHERE key IN", keys)
+            answers = _loads([texts for _, texts, _ in rows])
+            refs = _loads([messages or "null" for _, _, messages in rows])
+            calls = {key: (messages, texts) for (key, _, _), texts, messages in zip(rows, answers, refs, strict=True)}
+            paragraph_ids = {i for messages, _ in calls.values() for _, ids in messages or () for i in ids}
+            rows = self._rows("SELECT id, lines FROM paragraphs WHERE id IN", paragraph_ids)
+            paragraphs = dict(zip((i for i, _ in rows), _loads([lines for _, lines in rows]), strict=True))
             line_ids = {i for ids in paragraphs.values() for i in ids}
             lines = dict(self._rows("SELECT id, text FROM lines WHERE id IN", line_ids))
         return Recorded(calls, paragraphs, lines)
@@ -286,8 +287,8 @@ class ResponseCache:
     def _rows(self, select: str, values: Iterable[Any]) -> list[tuple]:
         """`select ... IN (values)`, in chunks that SQLite's parameter limit allows."""
         values, rows = list(values), []
-        for start in range(0, len(values), 500):
-            chunk = values[start : start + 500]
+        for start in range(0, len(values), _IN_CHUNK):
+            chunk = values[start : start + _IN_CHUNK]
             rows += self._db.execute(f"{select} ({','.join('?' * len(chunk))})", chunk).fetchall()
         return rows
 
@@ -354,6 +355,11 @@ class ResponseCache:
             f"{self.path}: not a usable LLM response cache ({error}): move it aside, or set llm.cache_path to "
             "another file, to start a new cache"
         )
+
+
+def _loads(texts: list[str]) -> list[Any]:
+    """Many JSON texts decoded in one call (much faster than one call each)."""
+    return json.loads(f"[{','.join(texts)}]")
 
 
 def _columns(db: sqlite3.Connection) -> set[str]:

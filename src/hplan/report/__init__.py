@@ -66,8 +66,10 @@ class RunData:
     episodes: pd.DataFrame
     steps: dict[str, list[dict[str, Any]]]  # episode id -> its planning steps, in order
     cache_note: str
-    recorded: Recorded = field(default_factory=lambda: Recorded({}, {}, {}))
-    roles: dict[str, str] = field(default_factory=dict)  # request key -> the role that asked it
+    # the recorded calls coded for the pages (_code): request key -> (role, messages as [[role, [paragraph id,
+    # ...]], ...] or None, replies as [[line index, ...], ...]); paragraph id -> [line index, ...]
+    calls: dict[str, tuple[str, list[list[Any]] | None, list[list[int]]]] = field(default_factory=dict)
+    paragraphs: dict[int, list[int]] = field(default_factory=dict)
 
     @property
     def split(self) -> str:
@@ -108,12 +110,13 @@ def build(run_dirs: Sequence[Path], out: Path) -> Built:
     runs = [_load(Path(d)) for d in run_dirs]
     _label(runs)
     truth = _episodes(runs)
+    lines = Lines()
     for run in runs:
-        _recorded_calls(run)
+        _recorded_calls(run, lines)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp"))
     try:
-        pages = _write(runs, truth, tmp)
+        pages = _write(runs, truth, lines, tmp)
         _replace(tmp, out)
     finally:
         if tmp.exists():
@@ -167,8 +170,9 @@ def _episodes(runs: Sequence[RunData]) -> dict[str, Episode]:
     return out
 
 
-def _recorded_calls(run: RunData) -> None:
-    """The recorded requests of the run's steps, from the response cache its config names (read-only)."""
+def _recorded_calls(run: RunData, lines: Lines) -> None:
+    """The recorded requests of the run's steps, from the response cache its config names (read-only), coded
+    with the report's `lines`."""
     keys = {k for steps in run.steps.values() for s in steps for k in s["requests"]}
     cache_path = Path(str((run.config.get("llm") or {}).get("cache_path", "")))
     if not keys:
@@ -182,11 +186,11 @@ def _recorded_calls(run: RunData) -> None:
         return
     cache = ResponseCache(cache_path, readonly=True)
     try:
-        run.recorded = cache.recorded(sorted(keys))
+        recorded = cache.recorded(sorted(keys))
     finally:
         cache.close()
-    run.roles = _roles(run.recorded)
-    run.cache_note = f"{run.label}: {len(run.recorded.calls)} of {len(keys)} requests found in {cache_path}"
+    _code(run, recorded, lines)
+    run.cache_note = f"{run.label}: {len(run.calls)} of {len(keys)} requests found in {cache_path}"
 
 
 # --- writing ----------------------------------------------------------------------------------------------------
@@ -207,7 +211,7 @@ def _environment() -> jinja2.Environment:
     return env
 
 
-def _write(runs: list[RunData], truth: Mapping[str, Episode], out: Path) -> int:
+def _write(runs: list[RunData], truth: Mapping[str, Episode], lines: Lines, out: Path) -> int:
     """The report's files in `out`; the number of episode pages."""
     env = _environment()
     templates = files("hplan.report").joinpath("templates")
@@ -217,9 +221,9 @@ def _write(runs: list[RunData], truth: Mapping[str, Episode], out: Path) -> int:
     page_of = {episode_id: f"episodes/e{n}.html" for n, episode_id in enumerate(ids)}
     rows = {r.label: {row["episode_id"]: row for row in r.episodes.to_dict("records")} for r in runs}
     (out / "episodes").mkdir()
-    page, lines = env.get_template("episode.html.j2"), Lines()
+    page = env.get_template("episode.html.j2")
     for episode_id in ids:
-        sections = [_section(k, r, rows[r.label][episode_id], truth.get(episode_id), lines) for k, r in enumerate(runs)
+        sections = [_section(k, r, rows[r.label][episode_id], truth.get(episode_id)) for k, r in enumerate(runs)
                     if episode_id in rows[r.label]]  # fmt: skip
         html = page.render(episode_id=episode_id, episode=truth.get(episode_id), sections=sections, version=__version__)
         (out / page_of[episode_id]).write_text(html)
@@ -349,7 +353,7 @@ def _browser(
     return out
 
 
-def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | None, lines: Lines) -> dict[str, Any]:
+def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | None) -> dict[str, Any]:
     """One run's view of one episode: its outcome, its planning steps and its calls (packed)."""
     truth = PddlArgs.of_trial(episode.trial).as_dict() if episode else {}
     steps = run.steps.get(row["episode_id"], [])
@@ -364,7 +368,7 @@ def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | No
         "truth": truth,
         "steps": steps,
         "recorded": bool(keys),
-        "calls": _pack([s["requests"] for s in steps], run, lines),
+        "calls": _pack([s["requests"] for s in steps], run),
     }
 
 
@@ -397,26 +401,36 @@ def _roles(recorded: Recorded) -> dict[str, str]:
     return out
 
 
-def _pack(steps: Sequence[Sequence[str]], run: RunData, lines: Lines) -> str:
+def _code(run: RunData, recorded: Recorded, lines: Lines) -> None:
+    """The run's recorded calls for its pages (RunData.calls, .paragraphs): their lines as the report's `lines`,
+    each distinct reply split once."""
+    line = {j: lines.of(text) for j, text in recorded.lines.items()}
+    run.paragraphs = {i: [line[j] for j in ids] for i, ids in recorded.paragraphs.items()}
+    replies: dict[str, list[int]] = {}
+    for text in {t for _, texts in recorded.calls.values() for t in texts}:
+        replies[text] = [lines.of(part) for part in text.split("\n")]
+    roles = _roles(recorded)
+    run.calls = {key: (roles[key], refs, [replies[t] for t in texts]) for key, (refs, texts) in recorded.calls.items()}
+
+
+def _pack(steps: Sequence[Sequence[str]], run: RunData) -> str:
     """The calls of one run's episode for its page: JSON {"p": [[line index, ...] per paragraph], "s": [[call,
     ...] per step]}, a call [its request key's first 12 characters, role, [[role, [paragraph index, ...]], ...]
     or null where the cache holds no messages, [[line index, ...] per reply]], or its key alone where the cache
     does not hold it; each paragraph once, deflated and base64'd."""
-    paragraphs: dict[int, int] = {}  # the cache's paragraph id -> its index in "p"
+    index: dict[int, int] = {}  # the cache's paragraph id -> its index in "p"
 
     def call(key: str) -> list[Any]:
-        if key not in run.recorded.calls:
+        if key not in run.calls:
             return [key[:12]]
-        refs, replies = run.recorded.calls[key]
-        messages = None
-        if refs is not None:
-            messages = [[role, [paragraphs.setdefault(i, len(paragraphs)) for i in ids]] for role, ids in refs]
-        return [key[:12], run.roles[key], messages, [[lines.of(line) for line in r.split("\n")] for r in replies]]
+        role, refs, replies = run.calls[key]
+        messages = (
+            None if refs is None else [[who, [index.setdefault(i, len(index)) for i in ids]] for who, ids in refs]
+        )
+        return [key[:12], role, messages, replies]
 
     calls = [[call(key) for key in keys] for keys in steps]
-    text = run.recorded.lines
-    coded = [[lines.of(text[j]) for j in run.recorded.paragraphs[i]] for i in paragraphs]
-    return _deflate(json.dumps({"p": coded, "s": calls}, separators=(",", ":")))
+    return _deflate(json.dumps({"p": [run.paragraphs[i] for i in index], "s": calls}, separators=(",", ":")))
 
 
 def _deflate(text: str) -> str:
