@@ -19,13 +19,15 @@ the page loads. Runs are read through `hplan.results`; the cache is opened read-
 from __future__ import annotations
 
 import base64
+import gc
 import json
 import os
 import shutil
 import tempfile
 import time
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib.resources import files
@@ -102,6 +104,25 @@ def runs_under(eval_dir: Path) -> list[Path]:
 def build(run_dirs: Sequence[Path], out: Path) -> Built:
     """Write the report of `run_dirs` to `out` (whole or not at all; an earlier report there is replaced,
     anything else is refused)."""
+    with _collector_paused():
+        return _build(run_dirs, out)
+
+
+@contextmanager
+def _collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector paused: a build makes millions of small lists and dicts (the records,
+    the calls) and frees few, so the collector would walk the growing heap again and again (half the time of
+    a build of two full runs); the build leaves no cycles worth collecting before it ends."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _build(run_dirs: Sequence[Path], out: Path) -> Built:
     started = time.perf_counter()
     if not run_dirs:
         raise UsageError("name at least one run folder, e.g. hplan report runs/eval/offline/seed0/hindsight-valid_seen")
