@@ -9,6 +9,7 @@ e.g. runs/eval/offline/seed0 after `make table3`; without them it says so and me
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 import time
@@ -25,13 +26,17 @@ def main(eval_dir: Path) -> None:
         print(f"bench_report: skipped, no finished run in {', '.join(missing)}: run `make table3` first")
         return
     with tempfile.TemporaryDirectory() as tmp:
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), time.process_time()
         built = build(runs, Path(tmp) / "report")
-        wall = time.perf_counter() - started
+        wall, cpu = time.perf_counter() - started, time.process_time() - cpu
+        lines = (Path(tmp) / "report" / "lines.js").stat().st_size
         print(f"hplan report of {len(runs)} runs ({built.episodes} episode pages) from {eval_dir}:")
         for line in describe(built):
             print(f"  {line}")
-        print(f"  build {wall:.1f} s [<= 30 s], folder {built.bytes / 1e6:.1f} MB")
+        print(
+            f"  build {wall:.1f} s [<= 30 s] ({cpu:.1f} s of CPU; load average {os.getloadavg()[0]:.1f} on "
+            f"{os.cpu_count()} cores), folder {built.bytes / 1e6:.1f} MB (lines.js {lines / 1e6:.1f} MB)"
+        )
 
 
 if __name__ == "__main__":

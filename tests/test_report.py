@@ -147,6 +147,30 @@ def test_the_report_opens_from_disk_filters_to_a_failed_episode_and_shows_its_st
         browser.close()
 
 
+def test_the_pages_give_every_call_of_every_step_word_for_word_as_the_cache_holds_it(runs, base, tmp_path):
+    out = tmp_path / "report"
+    result = CliRunner().invoke(app, ["report", str(runs["hindsight"]), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    script = (out / "lines.js").read_text()
+    lines = json.loads(script.removeprefix("const LINES = ").removesuffix(";\n"))  # the report's lines, once each
+    steps = results.load_steps(runs["hindsight"])
+    cache = ResponseCache(compose(base).llm.cache_path, readonly=True)
+    found = cache.exchanges([k for keys in steps["requests"] for k in keys])
+    episodes = results.load(runs["hindsight"])["episode_id"]
+    for n, episode_id in enumerate(episodes):  # the pages in the order of the run's episodes
+        page = (out / "episodes" / f"e{n}.html").read_text()
+        packed = re.search(r'id="calls-r0">([^<]*)<', page).group(1)
+        calls = json.loads(zlib.decompress(base64.b64decode(packed)))  # as report.js unpacks them
+        text = [("\n".join(lines[i] for i in ids)) for ids in calls["p"]]
+        own = steps[steps["episode_id"] == episode_id]["requests"]
+        assert [[c[0] for c in step] for step in calls["s"]] == [[k[:12] for k in keys] for keys in own]
+        for keys, step in zip(own, calls["s"], strict=True):
+            for key, (_, role, messages, replies) in zip(keys, step, strict=True):
+                shown = tuple((who, "\n\n".join(text[i] for i in parts)) for who, parts in messages)
+                assert shown == found[key].messages and role in ("adapter", "actor", "critic")
+                assert ["\n".join(lines[i] for i in reply) for reply in replies] == found[key].texts
+
+
 def test_a_run_made_before_request_keys_were_recorded_is_shown_without_prompts(runs, tmp_path):
     old = old_copy(runs["hindsight"], tmp_path / "old" / "hindsight-valid_seen", keys=False)
     out = tmp_path / "report"
