@@ -192,3 +192,13 @@ def test_the_report_replaces_an_earlier_report_and_refuses_any_other_folder(runs
     result = CliRunner().invoke(app, ["report", str(runs["oracle"]), "--out", str(other)])
     assert result.exit_code == 2 and "is not an hplan report" in result.output
     assert (other / "mine.txt").read_text() == "keep"
+
+
+def test_runs_set_aside_are_not_taken_for_runs(runs, tmp_path):
+    from hplan.report import runs_under
+
+    here = tmp_path / "eval"
+    kept = shutil.copytree(runs["oracle"], here / runs["oracle"].name)
+    shutil.copytree(runs["oracle"], here / f"{kept.name}.old")
+    shutil.copytree(runs["oracle"], here / f"{kept.name}.old2")
+    assert runs_under(here) == [kept]

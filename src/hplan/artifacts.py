@@ -17,6 +17,7 @@ import fcntl
 import itertools
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -268,6 +269,11 @@ def free_name(path: Path, suffix: str) -> Path:
     where an original is put aside, never over another."""
     names = (path.with_name(f"{path.name}{suffix}{n or ''}") for n in itertools.count())
     return next(name for name in names if not name.exists())
+
+
+def is_set_aside(folder: Path) -> bool:
+    """Whether `folder` is an earlier run set aside (`set_aside`, `run_folder`): kept, but no longer a run."""
+    return re.fullmatch(r".+\.old\d*", folder.name) is not None
 
 
 def set_aside(folder: Path, log: Path) -> Path:

@@ -276,6 +276,7 @@ RANGES: dict[str, Range] = {
     "eval.num_shards": AT_LEAST_ONE,
 }
 
+
 def numeric_fields(schema: type = Config, prefix: str = "") -> dict[str, tuple[type, bool]]:
     """Every int or float field of the schema by dotted key: (int or float, whether it may be null)."""
     out: dict[str, tuple[type, bool]] = {}

@@ -44,6 +44,7 @@ from hplan.alfred.dataset import Episode, config_episodes
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.stats import subgoal_length
 from hplan.alfred.vocab import TASK_TYPES
+from hplan.artifacts import is_set_aside
 from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
 from hplan.intervals import METRICS
@@ -94,8 +95,12 @@ class Built:
 
 
 def runs_under(eval_dir: Path) -> list[Path]:
-    """The finished eval runs in `eval_dir` (the folders holding a metrics.json), by name."""
-    found = sorted(p.parent for p in eval_dir.glob("*/metrics.json") if not p.parent.name.startswith("."))
+    """The finished eval runs in `eval_dir` (the folders holding a metrics.json, not those set aside), by name."""
+    found = sorted(
+        p.parent
+        for p in eval_dir.glob("*/metrics.json")
+        if not p.parent.name.startswith(".") and not is_set_aside(p.parent)
+    )
     if not found:
         raise UsageError(f"no finished eval run in {eval_dir}: run `hplan eval` first, or name the run folders")
     return found
