@@ -33,7 +33,7 @@ class Models:
 
     @cached_property
     def encoder(self) -> Encoder:
-        return load_encoder(self.cfg.encoder.model, self.cfg.encoder.cache_dir)
+        return load_encoder(self.cfg.encoder.model, self.cfg.encoder.cache_dir, store=True)
 
     @cached_property
     def llm(self) -> LLM:

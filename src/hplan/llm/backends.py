@@ -127,6 +127,9 @@ class Backend(abc.ABC):
     cache: ResponseCache | None = None
     totals: UsageTotals
     label: ClassVar[str]  # what the metrics and tables call this kind of backend
+    # answers that cost nothing to compute again (the offline learner): the cache neither claims them nor
+    # counts them as payments, and writes them in batches (`flush`)
+    free: ClassVar[bool] = False
     model: str  # the model name its requests carry and the cache records
 
     @classmethod
@@ -136,15 +139,18 @@ class Backend(abc.ABC):
         return f"{llm.model} through {cls.label}"
 
     async def acomplete(self, request: Request) -> Completion:
-        """The cached answer if there is one, else the backend's own, recorded in the cache. The request is
-        claimed in the cache first: while another process or task asks it, this one waits for that answer
+        """The cached answer if there is one, else the backend's own, recorded in the cache. A paid request
+        is claimed in the cache first: while another process or task asks it, this one waits for that answer
         rather than paying for it again."""
         if (recording := RECORDING.get()) is not None:
             recording.append(request)
         if self.cache is None or not self.cache.cacheable(request):
             return await self._answer(request)
-        while (claim := self.cache.claim(request)) is Claim.BUSY:
-            await asyncio.sleep(CLAIM_POLL_S)
+        if self.free:
+            claim = self.cache.get(request)
+        else:
+            while (claim := self.cache.claim(request)) is Claim.BUSY:
+                await asyncio.sleep(CLAIM_POLL_S)
         if isinstance(claim, Completion):
             self.totals.cache_hits += 1
             self.totals.saved_cost_usd += claim.cost_usd
@@ -153,14 +159,25 @@ class Backend(abc.ABC):
         try:
             completion = await self._answer(request)
         except BaseException:
-            self.cache.release(request)
+            if not self.free:
+                self.cache.release(request)
             raise
-        self.cache.put(request, completion)
+        self.cache.put(request, completion, later=self.free)
         return completion
 
     def check(self) -> None:
         """Refuse, before a run writes its first record, what would stop its first call (nothing, for a backend
         that needs nothing outside this process)."""
+        return None
+
+    def flush(self) -> None:
+        """Write the free answers the cache holds back (before the records that used them are written)."""
+        if self.cache is not None:
+            self.cache.flush()
+
+    def prepare(self, texts: Sequence[str]) -> None:
+        """Get ready for prompts about these instructions (a run's episodes and examples) before the first
+        request: nothing for a model behind an API; the offline learner encodes what it will ground."""
         return None
 
     @abc.abstractmethod

@@ -1,9 +1,12 @@
 """The persistent LLM response cache: one SQLite file that many processes and threads can share.
 
-Each answer is written as it arrives (the first answer to a request stays), so an interrupted run loses
-nothing and a rerun replays it at no cost. A request is claimed before it is asked: a second process (or
-task) asking the same request at the same moment waits for the first one's answer instead of paying for it
-again, and takes the claim over when its owner died. The same key names a request to the loopback server,
+Each paid answer is written, synced, as it arrives (the first answer to a request stays), so an interrupted
+run loses nothing and a rerun replays it at no cost. A request is claimed before it is asked: a second
+process (or task) asking the same request at the same moment waits for the first one's answer instead of
+paying for it again, and takes the claim over when its owner died. A free answer (the offline learner's:
+computing it again costs nothing) is neither claimed nor counted as a payment, and is held back to be
+written in batches (`put(..., later=True)`, then `flush`, which the pipeline calls before it writes the
+records that used them). The same key names a request to the loopback server,
 which can serve a recorded cache to anyone.
 """
 
@@ -69,6 +72,7 @@ PARAGRAPH = "\n\n"
 CLAIM_TIMEOUT_S = 1800.0
 # How many values one `IN (...)` query binds: few queries, under SQLite's bound on parameters (32766 since 3.32).
 _IN_CHUNK = 30000
+FLUSH_EVERY = 1000  # free answers held back at most before they are written
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,7 @@ class ResponseCache:
         self.cache_sampled = cache_sampled
         self._lock = threading.Lock()
         self._me = (socket.gethostname(), os.getpid())
+        self._later: dict[str, tuple[tuple, tuple]] = {}  # free answers not yet written: (messages, row)
         try:
             self._db = self._connect_readonly() if readonly else self._connect()
         except sqlite3.DatabaseError as error:
@@ -177,6 +182,9 @@ class ResponseCache:
             return self._recorded(request_key(request))
 
     def _recorded(self, key: str) -> Completion | None:
+        if (held := self._later.get(key)) is not None:
+            _, (_, texts, prompt_tokens, completion_tokens, cost_usd) = held
+            return Completion(json.loads(texts), prompt_tokens, completion_tokens, cost_usd, cached=True)
         row = self._db.execute(
             "SELECT texts, prompt_tokens, completion_tokens, cost_usd FROM responses WHERE key = ?", (key,)
         ).fetchone()
@@ -205,30 +213,43 @@ class ResponseCache:
                 "DELETE FROM claims WHERE key = ? AND host = ? AND pid = ?", (request_key(request), *self._me)
             )
 
-    def put(self, request: Request, completion: Completion) -> None:
+    def put(self, request: Request, completion: Completion, later: bool = False) -> None:
         """Record `completion` and drop the request's claim, unless the request is uncacheable; a request
-        recorded already keeps its first answer and counts one more payment."""
+        recorded already keeps its first answer and counts one more payment. `later`: a free answer, held
+        back until `flush` (or FLUSH_EVERY of them) and never counted as a payment."""
         if not self.cacheable(request):
             return
         key = request_key(request)
+        row = (
+            request.model,
+            json.dumps(completion.texts, ensure_ascii=False, allow_nan=False),
+            completion.prompt_tokens,
+            completion.completion_tokens,
+            completion.cost_usd,
+        )
+        if later:
+            with self._lock:
+                self._later[key] = (request.messages, row)
+            if len(self._later) >= FLUSH_EVERY:
+                self.flush()
+            return
         with self._transaction():
-            messages, ids = self._store_messages(request.messages)
-            self._db.execute(
-                "INSERT INTO responses (key, model, texts, prompt_tokens, completion_tokens, cost_usd, paid, "
-                "messages) VALUES (?, ?, ?, ?, ?, ?, 1, ?) ON CONFLICT(key) DO UPDATE SET paid = paid + 1, "
-                "messages = coalesce(messages, excluded.messages)",
-                (
-                    key,
-                    request.model,
-                    json.dumps(completion.texts, ensure_ascii=False, allow_nan=False),
-                    completion.prompt_tokens,
-                    completion.completion_tokens,
-                    completion.cost_usd,
-                    messages,
-                ),
-            )
+            ids = self._write_later()
+            ids |= self._insert(key, request.messages, row, paid=True)
             self._db.execute("DELETE FROM claims WHERE key = ?", (key,))
         self._ids |= ids
+
+    def _insert(self, key: str, messages: tuple[tuple[str, str], ...], row: tuple, paid: bool) -> dict:
+        """One answer recorded (in the caller's transaction), counted as one more payment when `paid`; the new
+        message ids, to remember once it commits."""
+        refs, ids = self._store_messages(messages)
+        self._db.execute(
+            "INSERT INTO responses (key, model, texts, prompt_tokens, completion_tokens, cost_usd, paid, "
+            "messages) VALUES (?, ?, ?, ?, ?, ?, 1, ?) ON CONFLICT(key) DO UPDATE SET "
+            f"{'paid = paid + 1, ' if paid else ''}messages = coalesce(messages, excluded.messages)",
+            (key, *row, refs),
+        )
+        return ids
 
     def _store_messages(self, messages: tuple[tuple[str, str], ...]) -> tuple[str, dict]:
         """`messages` as the JSON of their paragraph ids, storing the paragraphs and lines not stored yet (in
@@ -258,6 +279,7 @@ class ResponseCache:
         """The recorded requests named by `keys` (a key not recorded is left out) as the cache stores them: their
         answers, their messages as paragraph ids where this hplan stored them (a cache made before it did holds
         answers only), those paragraphs as line ids, and those lines."""
+        self.flush()
         with self._guard():
             with_messages = "messages" in _columns(self._db)
             column = "messages" if with_messages else "NULL"
@@ -292,23 +314,42 @@ class ResponseCache:
             rows += self._db.execute(f"{select} ({','.join('?' * len(chunk))})", chunk).fetchall()
         return rows
 
+    def flush(self) -> None:
+        """Write the free answers held back, in one transaction."""
+        if self._later:
+            with self._transaction():
+                ids = self._write_later()
+            self._ids |= ids
+
+    def _write_later(self) -> dict:
+        """The free answers held back, recorded (in the caller's transaction); their new message ids."""
+        ids: dict = {}
+        for key, (messages, row) in self._later.items():
+            ids |= self._insert(key, messages, row, paid=False)
+        self._later.clear()
+        return ids
+
     def answers(self) -> dict[str, list[str]]:
         """Every recorded request key and its texts: what the loopback server replays."""
+        self.flush()
         with self._guard():
             rows = self._db.execute("SELECT key, texts FROM responses").fetchall()
         return {key: json.loads(texts) for key, texts in rows}
 
     def paid_twice(self) -> int:
         """How many recorded requests were answered more than once (0 when no call was paid twice)."""
+        self.flush()
         with self._guard():
             return self._db.execute("SELECT COUNT(*) FROM responses WHERE paid > 1").fetchone()[0]
 
     def __len__(self) -> int:
+        self.flush()
         with self._guard():
             return self._db.execute("SELECT COUNT(*) FROM responses").fetchone()[0]
 
     def close(self) -> None:
         """Close the database connection."""
+        self.flush()
         with self._lock:
             self._db.close()
 

@@ -3,6 +3,7 @@ kNN retriever over its task texts (frozen sentence encoder, Euclidean distance, 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -55,6 +56,22 @@ class Library:
     gt_critic: Shelf
     hind_actor: Shelf
     hind_critic: Shelf
+
+    @property
+    def shelves(self) -> tuple[Shelf, ...]:
+        return (self.gt, self.gt_critic, self.hind_actor, self.hind_critic)
+
+    def texts(self) -> list[str]:
+        """The instructions of every example, once each."""
+        return list(dict.fromkeys(s.task for shelf in self.shelves for s in shelf.samples))
+
+    def prepare(self, queries: Sequence[str]) -> None:
+        """Encode a run's queries in one batch before its first episode (the encoder memoises them), rather
+        than one at a time as episodes start."""
+        for shelf in self.shelves:
+            if shelf.retriever is not None:
+                shelf.retriever.encoder.encode(list(dict.fromkeys(queries)))
+                return
 
 
 def build_library(gt: list[PoolSample], hind: list[HindsightSample], encoder: Encoder, cache_dir: Path) -> Library:

@@ -93,6 +93,10 @@ class Grounder:
         self._mentions: dict[tuple, list[Mention]] = {}
         self.type_vectors = self.vectors([type_phrase(t) for t in self.types])
 
+    def prepare(self, texts: Sequence[str]) -> None:
+        """Encode the phrases of `texts` in one go (a few large batches, not a small one per request)."""
+        self.vectors([p for text in dict.fromkeys(texts) for _, _, p in _ngrams(text)])
+
     def vectors(self, texts: Sequence[str]) -> np.ndarray:
         missing = [t for t in dict.fromkeys(texts) if t not in self._memo]
         if missing:
@@ -182,6 +186,7 @@ class OfflineBackend(Backend):
     """The learner behind the backend interface: answers a request from its rendered messages alone."""
 
     label = "offline"
+    free = True
 
     def __init__(self, encoder: Encoder, cache: ResponseCache | None = None, model: str = f"offline-v{VERSION}"):
         self.learner = InContextLearner(encoder)
@@ -198,6 +203,9 @@ class OfflineBackend(Backend):
     @classmethod
     def describe(cls, llm: Any) -> str:
         return DESCRIPTION
+
+    def prepare(self, texts: Sequence[str]) -> None:
+        self.learner.prepare(texts)
 
     async def _answer(self, request: Request) -> Completion:
         try:
@@ -227,6 +235,12 @@ class InContextLearner:
 
     def answer(self, prompt: Prompt) -> str:
         return self._roles[prompt.role](prompt)
+
+    def prepare(self, texts: Sequence[str]) -> None:
+        """Encode what grounding `texts` needs, phrases and then the instructions with their objects masked,
+        in a few large batches."""
+        self.grounder.prepare(texts)
+        self.grounder.vectors([self._masked(t) for t in dict.fromkeys(texts)])
 
     def answer_messages(self, messages: Sequence[tuple[str, str]]) -> str:
         """What the backend answers: the rendering read back, then answered."""

@@ -23,7 +23,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from functools import cache
+from functools import cache, lru_cache
 from importlib.resources import files
 
 from hplan.alfred.pddl import PddlArgs
@@ -219,7 +219,7 @@ def parse_messages(messages: Sequence[tuple[str, str]]) -> Prompt:
         raise PromptFormatError(f"a {role} prompt without its query")
     if blocks[-1][-1] != CUE[role]:
         raise PromptFormatError(f"a {role} prompt that does not end with {CUE[role]!r}")
-    examples = tuple(_sample(role, b) for b in blocks[:-1])
+    examples = tuple(_example(role, tuple(b)) for b in blocks[:-1])
     query_lines = blocks[-1][:-1]
     n = 1
     if role == "actor" and query_lines and (m := re.fullmatch(r"Propose (\d+) different .*", query_lines[-1])):
@@ -250,6 +250,13 @@ def _blocks(lines: list[str]) -> list[list[str]]:
 
 def _after(line: str, prefix: str) -> str | None:
     return line[len(prefix) :] if line.startswith(prefix) else None
+
+
+@lru_cache(maxsize=4096)
+def _example(role: str, lines: tuple[str, ...]) -> Sample:
+    """An example's transcript back into a `Sample`, memoised: a run's prompts show the same few examples
+    again and again."""
+    return _sample(role, list(lines))
 
 
 def _sample(role: str, lines: list[str]) -> Sample:

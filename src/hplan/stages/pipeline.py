@@ -169,6 +169,10 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
     budget guard and Ctrl-C stop the run cleanly: the episodes in flight are dropped whole, to be rerun
     when the same command resumes."""
     env = environment(cfg)
+    if ctx.llm is not None and ctx.library is not None:
+        tasks = [e.task_desc for e in todo]
+        ctx.library.prepare(tasks)
+        ctx.llm.backend.prepare([*tasks, *ctx.library.texts()])
 
     async def main() -> None:
         size = cfg.eval.concurrency
@@ -176,6 +180,8 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
             chunk = todo[start : start + size]
             results = await asyncio.gather(*(run_episode(planner, e, env, ctx) for e in chunk), return_exceptions=True)
             stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
+            if ctx.llm is not None:
+                ctx.llm.backend.flush()  # the answers a record used are on disk before it is
             for episode, result in zip(chunk, results, strict=True):
                 if isinstance(result, LLMCallFailed):
                     result = EpisodeRecord(**episode.ids(), errored=True, error=str(result))
@@ -242,7 +248,9 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
         for r in todo:
             episode = train[r.episode_id]
             job = hindsight.relabel(models.llm, models.mapper, by_task[r.episode_id], r, episode, env)
-            log.append(*(sample.to_dict() for sample in asyncio.run(job)))  # its two records whole or neither
+            samples = asyncio.run(job)
+            models.llm.backend.flush()  # the answers the samples used are on disk before they are
+            log.append(*(sample.to_dict() for sample in samples))  # its two records whole or neither
             tick(r.to_dict())
     return out
 
