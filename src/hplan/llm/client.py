@@ -56,38 +56,58 @@ class ChatPrompt(Protocol):
     def max_tokens(self) -> int: ...
 
 
+@dataclass
+class Made:
+    """One call as `Calls` keeps it: its request key, and its reply when no parser accepted it."""
+
+    key: str = ""
+    failure: dict[str, str] | None = None
+
+
 class Calls:
     """The parsed LLM calls of one episode (or one relabeling): each reply goes through its parser, and a
     reply no parser accepts is kept (role, raw text, error) in the order the calls were made, whatever
     order concurrent calls finish in."""
 
-    def __init__(self, llm: LLM):
+    def __init__(self, llm: LLM, meter: Meter | None = None):
         self.llm = llm
-        self.meter = Meter()
-        self._failures: list[dict[str, str] | None] = []
-        self._keys: list[str] = []
+        self.meter = Meter() if meter is None else meter
+        self._made: list[Made | Calls] = []  # each call in the order made, or a part attached
         self._taken = 0  # the calls whose keys `take_requests` has handed out
 
+    def part(self) -> Calls:
+        """Calls counted in this meter and listed where `attach` puts them, whenever they are made: work
+        started early, or finishing late, keeps its place in the order."""
+        return Calls(self.llm, self.meter)
+
+    def attach(self, part: Calls) -> None:
+        """List `part`'s calls here, after the calls made so far."""
+        self._made.append(part)
+
     async def ask(self, prompt: ChatPrompt, parse: Callable[[str], T], fallback: T) -> T:
-        slot = len(self._failures)
-        self._failures.append(None)  # the call's place, taken before it awaits
-        self._keys.append("")
+        made = Made()
+        self._made.append(made)  # the call's place, taken before it awaits
         reply = await self.llm.ask(prompt, self.meter)
-        self._keys[slot] = reply.key
+        made.key = reply.key
         try:
             return parse(reply.text)
         except ParseError as exc:
-            self._failures[slot] = {"role": prompt.role, "raw": reply.text, "error": str(exc)}
+            made.failure = {"role": prompt.role, "raw": reply.text, "error": str(exc)}
             return fallback
+
+    def made(self) -> list[Made]:
+        """Every call, those of the attached parts in their places."""
+        return [m for x in self._made for m in (x.made() if isinstance(x, Calls) else [x])]
 
     def take_requests(self) -> list[str]:
         """The request keys of the calls made since the last take, in call order: one planning step's."""
-        keys, self._taken = self._keys[self._taken :], len(self._keys)
+        made = self.made()
+        keys, self._taken = [m.key for m in made[self._taken :]], len(made)
         return keys
 
     @property
     def parse_failures(self) -> list[dict[str, str]]:
-        return [f for f in self._failures if f is not None]
+        return [m.failure for m in self.made() if m.failure is not None]
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import abc
 import asyncio
+import copy
 from dataclasses import dataclass, field, replace
 
 from hplan.alfred.dataset import Episode
@@ -88,14 +89,38 @@ class HindsightPlanner(Planner):
         return self.hindsight
 
     async def run(self, episode: Episode, rollout: Rollout, ctx: Context) -> Calls:
+        """Plan, execute, plan again. A step's action runs as soon as the search has settled it, and the next
+        step is planned while the rest of that search, which only the step's record shows, completes."""
         prompts = EpisodePrompts(self, ctx, episode)
-        for _ in range(self.max_planning_steps):
-            seen = rollout.env.seen()
-            pddl = await prompts.adapt(seen)
-            action, trace = await prompts.search(pddl, seen, rollout.history)
-            rollout.execute(action, adapter=pddl, search=trace, requests=prompts.calls.take_requests())
-            if rollout.env.done:
-                break
+        searches: list[asyncio.Task] = []
+        keys_of: list[tuple[Calls, list[str]]] = []  # each step's calls and its record's request keys
+        try:
+            for _ in range(self.max_planning_steps):
+                for search in searches:  # a search finishing in the background failed: the episode stops
+                    if search.done() and search.exception() is not None:
+                        raise search.exception()
+                step = prompts.using(prompts.calls.part())
+                prompts.calls.attach(step.calls)
+                seen = rollout.env.seen()
+                pddl = await step.adapt(seen)
+                trace: list[list[Candidate]] = []
+                requests: list[str] = []  # the step's request keys, once its search has made every call
+                settled: asyncio.Future[Subgoal] = asyncio.get_running_loop().create_future()
+                searches.append(asyncio.ensure_future(step.search(pddl, seen, rollout.history, settled, trace)))
+                keys_of.append((step.calls, requests))
+                await asyncio.wait((settled, searches[-1]), return_when=asyncio.FIRST_COMPLETED)
+                if not settled.done():
+                    searches[-1].result()  # it ended without settling: its error
+                rollout.execute(settled.result(), adapter=pddl, search=trace, requests=requests)
+                if rollout.env.done:
+                    break
+            await asyncio.gather(*searches)
+            for calls, requests in keys_of:
+                requests.extend(calls.take_requests())
+        finally:
+            for search in searches:
+                search.cancel()
+            await asyncio.gather(*searches, return_exceptions=True)
         return prompts.calls
 
 
@@ -116,6 +141,12 @@ class EpisodePrompts:
         self.hind_examples = library.hind_actor.nearest(task, planner.k_actor, exclude) if planner.hindsight else ()
         critics = library.hind_critic if planner.hindsight else library.gt_critic
         self.critic_examples = critics.nearest(task, planner.k_critic, exclude)
+
+    def using(self, calls: Calls) -> EpisodePrompts:
+        """These prompts, their calls counted and listed in `calls` (a part of the episode's)."""
+        other = copy.copy(self)
+        other.calls = calls
+        return other
 
     async def adapt(self, seen: tuple[str, ...]) -> PddlArgs | None:
         if not self.planner.adapter:
@@ -154,17 +185,24 @@ class EpisodePrompts:
         return a / b
 
     async def search(
-        self, pddl: PddlArgs | None, seen: tuple[str, ...], history: tuple[Step, ...]
-    ) -> tuple[Subgoal, list[list[Candidate]]]:
-        """Beam search over imagined rollouts; the first action of the best. At each depth the proposals of
-        every beam go out together, then the generator's and the critic's calls of all their children
-        (the backend bounds the concurrency); results and their order are those of a sequential search."""
+        self,
+        pddl: PddlArgs | None,
+        seen: tuple[str, ...],
+        history: tuple[Step, ...],
+        settled: asyncio.Future[Subgoal],
+        trace: list[list[Candidate]],
+    ) -> None:
+        """Beam search over imagined rollouts: `settled` gets the first action of the best as soon as it is
+        known (once every rollout held starts with one action, the values can only order them: often after
+        the first depth), `trace` each depth's ranked rollouts. At each depth the proposals of every beam go
+        out together, then the generator's and the critic's calls of all their children (the backend bounds
+        the concurrency); when every child stays in the beam whatever its value, the next depth's proposals
+        go out with those critic calls. Results and their order are those of a sequential search."""
         beam = [Node(history, None, 0.0)]
-        trace: list[list[Candidate]] = []
         generator = self.planner.generator
-        for _ in range(self.planner.depth):
-            growing = [node for node in beam if not node.ended]
-            proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+        growing = [node for node in beam if not node.ended]
+        proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+        for depth in range(self.planner.depth):
             pairs = [(node, action) for node, actions in zip(growing, proposals, strict=True) for action in actions]
             results = await asyncio.gather(
                 *(generator.predict(self, self.query(pddl, seen, node.steps), a) for node, a in pairs)
@@ -177,12 +215,31 @@ class EpisodePrompts:
                 for action in () if node.ended else proposals[growing.index(node)]:
                     children.setdefault((*node.steps, Step(action, next(imagined))), node.first or action)
             new = [steps for steps, c in children.items() if not isinstance(c, Node)]
-            values = dict(zip(new, await asyncio.gather(*(self.value(pddl, seen, st) for st in new)), strict=True))
+            valuing = asyncio.gather(*(self.value(pddl, seen, st) for st in new))
+            firsts = {c.first if isinstance(c, Node) else c for c in children.values()}
+            if len(firsts) == 1 and None not in firsts and not settled.done():
+                settled.set_result(firsts.pop())
+            ahead = {}
+            if depth + 1 < self.planner.depth and len(children) <= self.planner.breadth:
+                for steps in children:  # all stay in the beam: their proposals need no values
+                    if not (steps and steps[-1].subgoal.action == "Stop"):
+                        part = self.using(self.calls.part())
+                        ahead[steps] = (part.calls, asyncio.ensure_future(part.propose(pddl, seen, steps)))
+            values = dict(zip(new, await valuing, strict=True))
             nodes = [c if isinstance(c, Node) else Node(st, c, values[st]) for st, c in children.items()]
             if not nodes:
                 break
             ranked = sorted(nodes, key=lambda n: -n.value)  # stable: earlier proposals win ties
             trace.append([Candidate([str(s.subgoal) for s in n.steps[len(history) :]], n.value) for n in ranked])
             beam = ranked[: self.planner.breadth]
-        best = beam[0].first if beam and beam[0].first else STOP
-        return best, trace
+            if depth + 1 == self.planner.depth:
+                break
+            growing = [node for node in beam if not node.ended]
+            if ahead:
+                for node in growing:  # their calls listed in the order a sequential search makes them
+                    self.calls.attach(ahead[node.steps][0])
+                proposals = [await ahead[node.steps][1] for node in growing]
+            else:
+                proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+        if not settled.done():
+            settled.set_result(beam[0].first if beam and beam[0].first else STOP)
