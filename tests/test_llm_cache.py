@@ -220,3 +220,17 @@ def test_a_recorded_cache_is_read_without_changing_it(tmp_path):
     assert reader.answers() == {request_key(REQUEST): ["kept"]}
     reader.close()
     assert recorded.read_bytes() == before
+
+
+def test_free_answers_are_written_in_batches_and_never_count_as_payments(tmp_path):
+    path = tmp_path / "llm.sqlite"
+    cache = ResponseCache(path)
+    cache.put(REQUEST, answer("held back", cost=0.0), later=True)
+    assert cache.get(REQUEST).texts == ["held back"]  # this process sees it at once
+    assert ResponseCache(path).get(REQUEST) is None  # not on disk until flushed
+    cache.flush()
+    assert ResponseCache(path).get(REQUEST).texts == ["held back"]
+    other = ResponseCache(path)  # a second process computed it too: the first answer stays, no payment counted
+    other.put(REQUEST, answer("again", cost=0.0), later=True)
+    other.close()  # closing writes what is held back
+    assert ResponseCache(path).get(REQUEST).texts == ["held back"] and ResponseCache(path).paid_twice() == 0

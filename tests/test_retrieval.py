@@ -225,3 +225,24 @@ def test_vectors_do_not_depend_on_the_thread_count(encoder):
         done = subprocess.run(command, env=env, capture_output=True, check=True)
         out[n] = done.stdout
     assert out[1] == out[2] == out[4] == fresh(encoder).encode(TEXTS).tobytes()
+
+
+def test_a_vector_store_serves_every_text_once_computed_without_loading_the_model(encoder, tmp_path):
+    store = retrieval.VectorStore.of(encoder.name, tmp_path)
+    first = retrieval.SentenceEncoder(encoder.name, encoder.source, store=store)
+    computed = first.encode(TEXTS)
+    again = retrieval.SentenceEncoder(
+        encoder.name, encoder.source, store=retrieval.VectorStore.of(encoder.name, tmp_path)
+    )
+    assert np.array_equal(again.encode(TEXTS[::-1]), computed[::-1])
+    assert "model" not in vars(again)  # every text came from the store: torch never ran
+    assert np.array_equal(computed, fresh(encoder).encode(TEXTS))  # the store changes no vector
+    # another model (or another EMBEDDING_FORMAT) keeps its vectors apart
+    assert retrieval.VectorStore.of("another-model", tmp_path).get(TEXTS) == {}
+
+
+def test_a_damaged_vector_store_is_a_clear_error(tmp_path):
+    path = tmp_path / "vectors.sqlite"
+    path.write_bytes(b"not a database" * 100)
+    with pytest.raises(UsageError, match=f"{path}: not a usable store of encoder vectors.*move it aside"):
+        retrieval.VectorStore(path).get(["1 2"])
