@@ -111,13 +111,16 @@ def records(path: Path) -> list[dict]:
     return [r for r in (json.loads(x) for x in path.read_text().splitlines()) if r.get("kind") != "header"]
 
 
-def made_through_the_cli(alfred_root: Path, cache_dir: Path, root: Path) -> list[str]:
-    """A pool, 14 collected rollouts and their hindsight pool under `root`, made with `hplan pool`, `collect`
-    and `relabel` as a user types them: the overrides that point at them."""
+@pytest.fixture(scope="session")
+def cli_pipeline(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
+    """A pool, 14 collected rollouts and their hindsight pool, made once for the session with `hplan pool`,
+    `collect` and `relabel` as a user types them (the modules that run the CLI share them): their root and the
+    overrides that point at them."""
     from typer.testing import CliRunner
 
     from hplan.cli import app
 
+    root = tmp_path_factory.mktemp("cli-pipeline")
     common = [
         f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
         f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
@@ -126,7 +129,7 @@ def made_through_the_cli(alfred_root: Path, cache_dir: Path, root: Path) -> list
     for command in ("pool", "collect", "relabel"):
         result = CliRunner().invoke(app, [command, *common])
         assert result.exit_code == 0, result.output
-    return common
+    return root, common
 
 
 def episode_record(goal: tuple[int, int] | None = (0, 1), **fields):

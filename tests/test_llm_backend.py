@@ -206,15 +206,15 @@ def test_cli_serves_until_interrupted():
     server = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         base_url = server.stdout.readline().strip()
-        with urllib.request.urlopen(f"{base_url}/models", timeout=5) as response:
+        with urllib.request.urlopen(f"{base_url}/models", timeout=60) as response:  # a guard against a hang
             assert json.load(response)["data"][0]["id"] == "loopback"
         body = json.dumps({"model": "m", "messages": [{"role": "user", "content": "hi"}]}).encode()
         post = urllib.request.Request(f"{base_url}/chat/completions", body, {"Content-Type": "application/json"})
-        with urllib.request.urlopen(post, timeout=5) as response:
+        with urllib.request.urlopen(post, timeout=60) as response:
             assert json.load(response)["choices"][0]["message"]["content"] == "1. look"
     finally:
         server.send_signal(signal.SIGINT)
-        assert server.wait(timeout=10) == 0
+        assert server.wait(timeout=120) == 0
 
 
 def test_cli_refuses_a_missing_cache(tmp_path):

@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import made_through_the_cli
 from typer.testing import CliRunner
 
 from hplan.artifacts import JsonlLog, read_jsonl, write_jsonl
@@ -169,8 +168,8 @@ def test_a_damaged_middle_line_is_named_and_repair_keeps_every_good_record(tmp_p
     assert again.exit_code == 0 and "no damaged line" in again.output
 
 
-def test_an_eval_resumes_a_log_that_lost_its_last_newline(work, tmp_path):
-    _, common = work
+def test_an_eval_resumes_a_log_that_lost_its_last_newline(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     args = [*common, f"eval.dir={tmp_path}"]
     assert hplan("eval", "--limit", "4", *args).exit_code == 0
     log = tmp_path / "hindsight-valid_unseen-first4" / "episodes.jsonl"
@@ -184,20 +183,13 @@ def test_an_eval_resumes_a_log_that_lost_its_last_newline(work, tmp_path):
 # --- 3. one writer per run folder; one payment per request ------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def work(alfred_root, cache_dir, tmp_path_factory):
-    """A pool, 14 collected rollouts and their hindsight pool, made once: the overrides that point at them."""
-    root = tmp_path_factory.mktemp("lost")
-    return root, made_through_the_cli(alfred_root, cache_dir, root)
-
-
 def _eval(common: list[str], eval_dir: Path, cache: Path, limit: int = 10) -> list[str]:
     return [sys.executable, "-m", "hplan", "eval", "--limit", str(limit), *common, f"eval.dir={eval_dir}",
             f"llm.cache_path={cache}"]  # fmt: skip
 
 
-def test_a_second_eval_on_a_run_folder_being_written_is_refused(work, tmp_path):
-    _, common = work
+def test_a_second_eval_on_a_run_folder_being_written_is_refused(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     log = tmp_path / "hindsight-valid_unseen-first10" / "episodes.jsonl"
     JsonlLog(log, HEAD, expected=10)  # this process now writes that run
     done = subprocess.run(_eval(common, tmp_path, tmp_path / "llm.sqlite"), capture_output=True, text=True)
@@ -208,8 +200,8 @@ def test_a_second_eval_on_a_run_folder_being_written_is_refused(work, tmp_path):
     assert not (tmp_path / "llm.sqlite").exists() or len(ResponseCache(tmp_path / "llm.sqlite")) == 0
 
 
-def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(work, tmp_path):
-    _, common = work
+def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     cache = tmp_path / "shared.sqlite"
     # two runs on one folder (one of them waits its turn or is refused), a third on its own folder
     runs = [_eval(common, tmp_path / "one", cache), _eval(common, tmp_path / "one", cache),
@@ -230,8 +222,8 @@ def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(wo
 # --- 5. a response cache that vanishes or cannot be written ------------------------------------------------
 
 
-def test_deleting_the_cache_under_a_run_stops_it(work, tmp_path):
-    _, common = work
+def test_deleting_the_cache_under_a_run_stops_it(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     cache = tmp_path / "doomed.sqlite"
     log = tmp_path / "hindsight-valid_unseen-first60" / "episodes.jsonl"
     proc = subprocess.Popen(_eval(common, tmp_path, cache, limit=60), stdout=subprocess.DEVNULL,
@@ -245,14 +237,14 @@ def test_deleting_the_cache_under_a_run_stops_it(work, tmp_path):
     assert 2 <= len(ids) == len(set(ids)) < 60  # what was finished is kept
 
 
-def test_a_directory_as_the_cache_is_a_clean_error(work, tmp_path):
-    _, common = work
+def test_a_directory_as_the_cache_is_a_clean_error(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     result = hplan("eval", "--limit", "1", *common, f"llm.cache_path={tmp_path}", f"eval.dir={tmp_path / 'e'}")
     assert result.exit_code == 2 and f"{tmp_path} is a directory" in result.output
 
 
-def test_a_read_only_cache_is_a_clean_error(work, tmp_path):
-    _, common = work
+def test_a_read_only_cache_is_a_clean_error(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     cache = tmp_path / "ro.sqlite"
     ResponseCache(cache).close()
     with read_only(cache):
@@ -278,8 +270,8 @@ class read_only:
         self.path.chmod(0o644)
 
 
-def test_an_eval_without_its_key_stops_at_once(work, tmp_path):
-    _, common = work
+def test_an_eval_without_its_key_stops_at_once(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     args = ["eval", "--limit", "2", *common, "planner=llm_planner", "llm=gpt-4-turbo",
             f"llm.cache_path={tmp_path / 'llm.sqlite'}", f"eval.dir={tmp_path}"]  # fmt: skip
     result = runner.invoke(app, args, env={"OPENAI_API_KEY": None})

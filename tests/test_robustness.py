@@ -9,11 +9,11 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import made_through_the_cli
 from typer.testing import CliRunner
 
 from hplan.cli import app
@@ -21,13 +21,6 @@ from hplan.llm.cache import ResponseCache
 from hplan.llm.server import Faults, LoopbackServer
 
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def work(alfred_root, cache_dir, tmp_path_factory):
-    """A pool, collected rollouts and a hindsight pool, made once: the overrides that point at them."""
-    root = tmp_path_factory.mktemp("robust")
-    return root, made_through_the_cli(alfred_root, cache_dir, root)
 
 
 def hplan(*args: str):
@@ -39,8 +32,8 @@ def run_dir(runs: Path, limit: int, planner: str = "hindsight", split: str = "va
     return runs / "eval" / "offline" / f"{planner}-{split}-first{limit}"
 
 
-def test_same_command_twice_gives_identical_files(work, tmp_path):
-    _, common = work
+def test_same_command_twice_gives_identical_files(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     outs = []
     for name, concurrency in (("a", 4), ("b", 4), ("c", 1)):
         runs = tmp_path / name
@@ -59,8 +52,8 @@ def _eval_cmd(common: list[str], runs: Path, cache: Path, limit: int) -> list[st
 
 
 @pytest.mark.slow
-def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(work, tmp_path):
-    _, common = work
+def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     limit = 24
     whole = tmp_path / "whole"
     done = subprocess.run(_eval_cmd(common, whole, tmp_path / "whole.sqlite", limit), capture_output=True, text=True)
@@ -92,15 +85,15 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(work, tmp_path)
 
 
 @pytest.fixture(scope="module")
-def recorded(work, tmp_path_factory):
+def recorded(cli_pipeline, tmp_path_factory):
     """The offline answers of a 100-episode LLM-Planner eval (few calls an episode), to serve over HTTP."""
-    _, common = work
+    _, common = cli_pipeline
     runs = tmp_path_factory.mktemp("recorded")
     result = hplan(
         "eval", "--limit", "100", *common, "planner=llm_planner", f"runs_dir={runs}", f"eval.dir={runs}/eval/offline"
     )
     assert result.exit_code == 0, result.output
-    root, _ = work
+    root, _ = cli_pipeline
     metrics = json.loads((run_dir(runs, 100, "llm_planner") / "metrics.json").read_text())
     return ResponseCache(root / "llm.sqlite").answers(), metrics
 
@@ -113,8 +106,8 @@ def _remote(common: list[str], base_url: str, runs: Path, *extra: str) -> list[s
 
 
 @pytest.mark.slow
-def test_a_100_episode_eval_survives_injected_faults(work, recorded, tmp_path):
-    _, common = work
+def test_a_100_episode_eval_survives_injected_faults(cli_pipeline, recorded, tmp_path):
+    _, common = cli_pipeline
     answers, clean = recorded
     faults = Faults(rate_limit_rate=0.08, error_rate=0.08, malformed_rate=0.03, empty_rate=0.03, reset_rate=0.03,
                     timeout_rate=0.01, wrong_format_rate=0.02, retry_after_s=0.01, stall_s=3.0, seed=3)  # fmt: skip
@@ -158,8 +151,8 @@ def test_a_100_episode_eval_survives_injected_faults(work, recorded, tmp_path):
 
 
 @pytest.mark.slow
-def test_budget_guard_stops_and_a_bigger_budget_finishes(work, tmp_path):
-    _, common = work
+def test_budget_guard_stops_and_a_bigger_budget_finishes(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     runs = tmp_path / "budget"
     with LoopbackServer(fallback="Act: Stop : NIL") as server:
         args = [*common, "llm=openai_compatible", "llm.model=openai/gpt-4-turbo", f"llm.api_base={server.base_url}",
@@ -175,8 +168,8 @@ def test_budget_guard_stops_and_a_bigger_budget_finishes(work, tmp_path):
     assert len(ids) == len(set(ids)) == 6
 
 
-def test_shards_merge_into_the_whole_run(work, tmp_path):
-    _, common = work
+def test_shards_merge_into_the_whole_run(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     whole, sharded = tmp_path / "whole", tmp_path / "sharded"
     assert hplan("eval", "--limit", "9", *common, f"eval.dir={whole}").exit_code == 0
     for i in range(3):
@@ -200,8 +193,8 @@ def test_shards_merge_into_the_whole_run(work, tmp_path):
 
 
 @pytest.mark.slow
-def test_joblib_sweep_over_two_shards(work, tmp_path):
-    _, common = work
+def test_joblib_sweep_over_two_shards(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     out = tmp_path / "sweep"
     args = [*common, f"runs_dir={tmp_path}", f"eval.dir={out}", "eval.limit=6", "eval.num_shards=2", "eval.shard=0,1",
             "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]  # fmt: skip
@@ -220,13 +213,13 @@ def _usage_error(result, *words: str) -> None:
     assert all(w in result.output for w in words), result.output
 
 
-def test_a_pool_from_another_config_is_refused(work):
-    _, common = work
+def test_a_pool_from_another_config_is_refused(cli_pipeline):
+    _, common = cli_pipeline
     _usage_error(hplan("pool", *common, "pool.seed=1"), "another config", "gt.jsonl")
 
 
-def test_a_corrupted_cache_is_named(work, tmp_path):
-    _, common = work
+def test_a_corrupted_cache_is_named(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     bad = tmp_path / "bad.sqlite"
     bad.write_bytes(b"this is not a database" * 100)
     _usage_error(hplan("eval", "--limit", "1", *common, f"llm.cache_path={bad}", f"eval.dir={tmp_path}"),
@@ -242,42 +235,73 @@ def test_a_corrupted_cache_is_named(work, tmp_path):
         ("eval.shard=3", ("eval.shard",)),
     ],
 )
-def test_invalid_overrides(work, tmp_path, override, words):
-    _, common = work
+def test_invalid_overrides(cli_pipeline, tmp_path, override, words):
+    _, common = cli_pipeline
     _usage_error(hplan("eval", *common, override, f"eval.dir={tmp_path}"), "invalid config", *words)
 
 
-def test_unknown_model_without_api_base(work, tmp_path):
-    _, common = work
+def test_unknown_model_without_api_base(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     result = hplan("eval", "--limit", "1", *common, "llm=openai_compatible", "llm.api_base=null",
                    "llm.model=no-such-model-anywhere", f"eval.dir={tmp_path}")  # fmt: skip
     _usage_error(result, "unknown LLM model", "api_base")
 
 
-def test_read_only_runs_dir(work, tmp_path):
-    _, common = work
+def test_read_only_runs_dir(cli_pipeline, tmp_path):
+    _, common = cli_pipeline
     target = Path("/proc/hplan-runs")  # writable by nobody, root included
     _usage_error(hplan("eval", "--limit", "1", *common, f"eval.dir={target}"), "cannot write", str(target))
     assert not target.exists()
 
 
+class Gated(LoopbackServer):
+    """A loopback server that answers `open_for` requests, then holds every later one until `gate` is set."""
+
+    def __init__(self, open_for: int, **kwargs):
+        super().__init__(**kwargs)
+        self.open_for = open_for
+        self.gate = threading.Event()
+        self._count = 0
+        self._count_lock = threading.Lock()
+
+    def respond(self, body: bytes) -> tuple[int, dict[str, str], bytes]:
+        with self._count_lock:
+            self._count += 1
+            held = self._count > self.open_for
+        if held:
+            self.gate.wait()
+        return super().respond(body)
+
+
 @pytest.mark.slow
-def test_ctrl_c_stops_cleanly_and_says_how_to_resume(work, tmp_path):
-    _, common = work
+def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
+    """The answers come over HTTP from a server that holds every request after the 20th until the test lets
+    them through: the run is stopped part way whatever the machine's speed."""
+    _, common = cli_pipeline
+    from hplan.planner.offline import VERSION
+
     runs = tmp_path / "interrupted"
-    cmd = _eval_cmd(common, runs, tmp_path / "c.sqlite", 40)
-    log = run_dir(runs, 40) / "episodes.jsonl"
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    while proc.poll() is None and (not log.exists() or len(log.read_text().splitlines()) <= 3):
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "Ctrl-C" in err and "resume with: hplan eval" in err
-    lines = log.read_text().splitlines()
-    assert all(json.loads(x) for x in lines) and 3 <= len(lines) - 1 < 40  # whole records only
-    assert not (run_dir(runs, 40) / "metrics.json").exists()
-    resumed = subprocess.run(cmd, capture_output=True, text=True)
+    log = runs / "eval" / "llm_planner-valid_unseen-first40" / "episodes.jsonl"
+    with Gated(open_for=20, fallback="Act: Stop : NIL") as server:
+        cmd = [sys.executable, "-m", "hplan", "eval", "--limit", "40", *common, "planner=llm_planner",
+               "llm=openai_compatible", f"llm.model=openai/offline-v{VERSION}", f"llm.api_base={server.base_url}",
+               f"llm.cache_path={tmp_path / 'c.sqlite'}", f"runs_dir={runs}", f"eval.dir={runs}/eval",
+               "eval.concurrency=2"]  # fmt: skip
+        try:
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            while proc.poll() is None and (not log.exists() or len(log.read_text().splitlines()) <= 3):
+                time.sleep(0.02)
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=120)
+            assert proc.returncode == 130, err
+            assert "Ctrl-C" in err and "resume with: hplan eval" in err
+            lines = log.read_text().splitlines()
+            assert all(json.loads(x) for x in lines) and 3 <= len(lines) - 1 < 40  # whole records only
+            assert not (log.parent / "metrics.json").exists()
+            server.gate.set()
+            resumed = subprocess.run(cmd, capture_output=True, text=True)
+        finally:
+            server.gate.set()
     assert resumed.returncode == 0, resumed.stderr
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
     assert len(ids) == len(set(ids)) == 40
