@@ -99,9 +99,10 @@ def _pool_cmd(data: list[str], path: Path) -> list[str]:
 def test_a_killed_pool_is_refused_downstream_and_resumed_to_the_uninterrupted_pool(alfred_root, cache_dir, tmp_path):
     data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}"]
     whole = tmp_path / "whole.jsonl"
-    assert subprocess.run(_pool_cmd(data, whole), capture_output=True).returncode == 0
+    pinned = {**os.environ, "GIT_DIR": os.devnull}  # the commit stamp: others may commit while the test runs
+    assert subprocess.run(_pool_cmd(data, whole), capture_output=True, env=pinned).returncode == 0
     pool = tmp_path / "killed.jsonl"
-    proc = subprocess.Popen(_pool_cmd(data, pool), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(_pool_cmd(data, pool), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=pinned)
     wait_for(proc, lambda: count_lines(pool) > 20)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -114,7 +115,7 @@ def test_a_killed_pool_is_refused_downstream_and_resumed_to_the_uninterrupted_po
     assert f"{pool} is incomplete ({kept} of 140 records): run `hplan pool`" in stage.output
     assert not (tmp_path / "collect" / "rollouts.jsonl").exists()
 
-    resumed = subprocess.run(_pool_cmd(data, pool), capture_output=True, text=True)
+    resumed = subprocess.run(_pool_cmd(data, pool), capture_output=True, text=True, env=pinned)
     assert resumed.returncode == 0, resumed.stderr
     assert pool.read_bytes() == whole.read_bytes()
 

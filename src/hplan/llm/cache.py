@@ -22,6 +22,7 @@ import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +99,7 @@ class CacheLost(HplanError):
     """The cache file was deleted or replaced under a running process: what it writes would be lost."""
 
 
+@lru_cache(maxsize=256)  # a request is looked up, then recorded: its key is computed once
 def request_key(request: Request) -> str:
     """The sha256 of the request's canonical JSON. `openai/x` and `x` are one request on the wire (litellm
     sends both as `x`), so the prefix is dropped; the api_base is not part of a request."""

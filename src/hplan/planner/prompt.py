@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import cache, lru_cache
 from importlib.resources import files
 
@@ -261,33 +261,34 @@ def _example(role: str, lines: tuple[str, ...]) -> Sample:
 
 def _sample(role: str, lines: list[str]) -> Sample:
     """One transcript of a planner role back into a `Sample`."""
-    s = Sample(task=lines[0].partition(": ")[2])
-    steps: list[Step] = []
+    fields: dict = {"task": lines[0].partition(": ")[2]}
+    steps: list[list] = []  # [sub-goal, feedback]
     predict: list[str] | None = None
     for line in lines[1:]:
         if predict is not None:
             predict.append(line)
-        elif (v := _after(line, "Step-by-step instructions: ")) is not None:
-            s = replace(s, instructions=(v,))
-        elif (v := _after(line, "Your knowledge about this task is: ")) is not None:
-            s = replace(s, pddl=PddlArgs.from_knowledge(v))
-        elif (v := _after(line, "The objects you have seen are: ")) is not None:
-            s = replace(s, seen=() if v == "none" else tuple(v.split(", ")))
-        elif (v := _after(line, "Your knowledge about the current state is: ")) is not None:
-            s = replace(s, state=v)
         elif (v := _after(line, "Act: ")) is not None:
-            steps.append(Step(Subgoal.parse(v)))
+            steps.append([Subgoal.parse(v), "OK"])
         elif (v := _after(line, ">")) is not None and steps:
-            steps[-1] = replace(steps[-1], feedback=v)
+            steps[-1][1] = v
+        elif (v := _after(line, "Step-by-step instructions: ")) is not None:
+            fields["instructions"] = (v,)
+        elif (v := _after(line, "Your knowledge about this task is: ")) is not None:
+            fields["pddl"] = PddlArgs.from_knowledge(v)
+        elif (v := _after(line, "The objects you have seen are: ")) is not None:
+            fields["seen"] = () if v == "none" else tuple(v.split(", "))
+        elif (v := _after(line, "Your knowledge about the current state is: ")) is not None:
+            fields["state"] = v
         elif (v := _after(line, "Critic: ")) is not None:
-            s = replace(s, critic=v)
+            fields["critic"] = v
         elif line == "Predict:":
             predict = []
     if predict is not None:
-        s = replace(s, pddl=PddlArgs.parse("\n".join(predict)))
-    if role == "generator" and steps and lines[-1].startswith("Act: "):
-        return replace(s, steps=tuple(steps[:-1]), proposal=steps[-1].subgoal)
-    return replace(s, steps=tuple(steps))
+        fields["pddl"] = PddlArgs.parse("\n".join(predict))
+    parsed = [Step(g, feedback) for g, feedback in steps]
+    if role == "generator" and parsed and lines[-1].startswith("Act: "):
+        return Sample(**fields, steps=tuple(parsed[:-1]), proposal=parsed[-1].subgoal)
+    return Sample(**fields, steps=tuple(parsed))
 
 
 def _relabel_query(role: str, lines: list[str]) -> Sample:
