@@ -237,26 +237,25 @@ class ResponseCache:
             return
         with self._transaction():
             ids = self._write_later()
-            ids |= self._insert(key, request.messages, row, paid=True)
+            self._insert(key, request.messages, row, paid=True, new=ids)
             self._db.execute("DELETE FROM claims WHERE key = ?", (key,))
         self._ids |= ids
 
-    def _insert(self, key: str, messages: tuple[tuple[str, str], ...], row: tuple, paid: bool) -> dict:
-        """One answer recorded (in the caller's transaction), counted as one more payment when `paid`; the new
-        message ids, to remember once it commits."""
-        refs, ids = self._store_messages(messages)
+    def _insert(self, key: str, messages: tuple[tuple[str, str], ...], row: tuple, paid: bool, new: dict) -> None:
+        """One answer recorded (in the caller's transaction), counted as one more payment when `paid`; the
+        message ids it stores go into `new`, to remember once the transaction commits."""
+        refs = self._store_messages(messages, new)
         self._db.execute(
             "INSERT INTO responses (key, model, texts, prompt_tokens, completion_tokens, cost_usd, paid, "
             "messages) VALUES (?, ?, ?, ?, ?, ?, 1, ?) ON CONFLICT(key) DO UPDATE SET "
             f"{'paid = paid + 1, ' if paid else ''}messages = coalesce(messages, excluded.messages)",
             (key, *row, refs),
         )
-        return ids
 
-    def _store_messages(self, messages: tuple[tuple[str, str], ...]) -> tuple[str, dict]:
+    def _store_messages(self, messages: tuple[tuple[str, str], ...], new: dict) -> str:
         """`messages` as the JSON of their paragraph ids, storing the paragraphs and lines not stored yet (in
-        the caller's transaction); the new ids, to remember once it commits."""
-        new: dict[tuple[str, bytes | str], int] = {}
+        the caller's transaction); the ids it stores go into `new` (those stored earlier in the transaction,
+        remembered once it commits)."""
 
         def line_id(text: str) -> int:
             if (found := self._ids.get(("line", text), new.get(("line", text)))) is None:
@@ -275,7 +274,7 @@ class ResponseCache:
             return found
 
         refs = [[role, [paragraph_id(p) for p in content.split(PARAGRAPH)]] for role, content in messages]
-        return json.dumps(refs, separators=(",", ":")), new
+        return json.dumps(refs, separators=(",", ":"))
 
     def recorded(self, keys: Iterable[str]) -> Recorded:
         """The recorded requests named by `keys` (a key not recorded is left out) as the cache stores them: their
@@ -327,7 +326,7 @@ class ResponseCache:
         """The free answers held back, recorded (in the caller's transaction); their new message ids."""
         ids: dict = {}
         for key, (messages, row) in self._later.items():
-            ids |= self._insert(key, messages, row, paid=False)
+            self._insert(key, messages, row, paid=False, new=ids)
         self._later.clear()
         return ids
 
