@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 from pathlib import Path
 
 import pytest
@@ -143,3 +144,9 @@ def episode_record(goal: tuple[int, int] | None = (0, 1), **fields):
     return EpisodeRecord(
         **{**ids, "planner": "hindsight", "goal": GoalScore(*goal) if goal else None, "end_reason": "stop", **fields}
     )
+
+
+def hears_ctrl_c() -> None:
+    """A child's SIGINT restored to Python's default (a KeyboardInterrupt), for tests that send it: a shell
+    starts background jobs with SIGINT ignored, and a child would inherit that."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -16,6 +16,7 @@ import urllib.request
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from conftest import hears_ctrl_c
 
 from hplan.errors import UsageError
 from hplan.llm.backends import (
@@ -203,7 +204,9 @@ def test_importing_the_layer_loads_neither_litellm_nor_torch():
 
 def test_cli_serves_until_interrupted():
     command = [sys.executable, "-c", "from hplan.llm.cli import app; app()", "serve", "--fallback", "1. look"]
-    server = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    server = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=hears_ctrl_c
+    )
     try:
         base_url = server.stdout.readline().strip()
         with urllib.request.urlopen(f"{base_url}/models", timeout=60) as response:  # a guard against a hang

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import hears_ctrl_c
 from typer.testing import CliRunner
 
 from hplan.cli import app
@@ -288,7 +289,9 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
                f"llm.cache_path={tmp_path / 'c.sqlite'}", f"runs_dir={runs}", f"eval.dir={runs}/eval",
                "eval.concurrency=2"]  # fmt: skip
         try:
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            proc = subprocess.Popen(
+                cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=hears_ctrl_c
+            )
             while proc.poll() is None and (not log.exists() or len(log.read_text().splitlines()) <= 3):
                 time.sleep(0.02)
             proc.send_signal(signal.SIGINT)

@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from conftest import hears_ctrl_c
 
 from hplan.config import compose
 from hplan.llm.cache import ResponseCache
@@ -129,7 +130,12 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str])
     )
     with (tmp_path / "sweep-1.log").open("w") as out:
         first = subprocess.Popen(
-            [sys.executable, "-m", "hplan", *sweep], env=cluster, cwd=tmp_path, stdout=out, stderr=subprocess.STDOUT
+            [sys.executable, "-m", "hplan", *sweep],
+            env=cluster,
+            cwd=tmp_path,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            preexec_fn=hears_ctrl_c,
         )
         try:
             _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1)
