@@ -51,8 +51,9 @@ def records(work: Path) -> int:
     return len(path.read_bytes().splitlines()) - 1 if path else 0
 
 
-def results(work: Path) -> dict[str, bytes]:
-    (folder,) = (work / "eval").iterdir()
+def results(work: Path, limit: int = LIMIT) -> dict[str, bytes]:
+    """The result files of the run of the first `limit` episodes under `work`."""
+    (folder,) = (work / "eval").glob(f"*-first{limit}")
     return {name: (folder / name).read_bytes() for name in RESULTS}
 
 
@@ -65,9 +66,11 @@ def test_results_do_not_depend_on_resumes_kills_or_threads(data, tmp_path):
         finish(hplan_eval(data, tmp_path / f"threads-{threads}", LIMIT, threads))
         assert results(tmp_path / f"threads-{threads}") == whole, f"{threads} threads vs 2"
 
-    finish(hplan_eval(data, tmp_path / "longer", 3))
+    finish(hplan_eval(data, tmp_path / "longer", 3))  # a run of its own, beside the longer one's
     finish(hplan_eval(data, tmp_path / "longer", LIMIT))
     assert results(tmp_path / "longer") == whole, "--limit 3, then --limit 12"
+    shorter = results(tmp_path / "longer", 3)["episodes.jsonl"].splitlines()[1:]
+    assert shorter == whole["episodes.jsonl"].splitlines()[1:4], "the first 3 episodes, as the longer run has them"
 
     killed = tmp_path / "killed"
     for k in (1, 5):  # killed once k records are on disk: the next episodes are mid-way, their answers cached

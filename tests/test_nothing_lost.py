@@ -202,13 +202,20 @@ def test_a_second_eval_on_a_run_folder_being_written_is_refused(cli_pipeline, tm
 
 
 def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(cli_pipeline, tmp_path):
+    """Paid answers (a litellm backend, served over HTTP; the offline learner's are free and never claimed):
+    three runs sharing one response cache ask the server each distinct request once."""
     _, common = cli_pipeline
+    from hplan.llm.server import LoopbackServer
+    from hplan.planner.offline import VERSION
+
     cache = tmp_path / "shared.sqlite"
-    # two runs on one folder (one of them waits its turn or is refused), a third on its own folder
-    runs = [_eval(common, tmp_path / "one", cache), _eval(common, tmp_path / "one", cache),
-            _eval(common, tmp_path / "other", cache)]  # fmt: skip
-    procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for cmd in runs]
-    outcomes = [(p.wait(), p.stderr.read()) for p in procs]
+    with LoopbackServer(fallback="Act: Stop : NIL") as server:
+        paid = ["llm=openai_compatible", f"llm.model=openai/offline-v{VERSION}", f"llm.api_base={server.base_url}"]
+        # two runs on one folder (one of them waits its turn or is refused), a third on its own folder
+        runs = [[*_eval(common, tmp_path / "one", cache), *paid], [*_eval(common, tmp_path / "one", cache), *paid],
+                [*_eval(common, tmp_path / "other", cache), *paid]]  # fmt: skip
+        procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for cmd in runs]
+        outcomes = [(p.wait(), p.stderr.read()) for p in procs]
     for code, err in outcomes:
         assert code == 0 or (code == 2 and "is being written by another hplan run" in err), err
     assert outcomes[2][0] == 0
@@ -218,6 +225,7 @@ def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(cl
         assert len(ids) == len(set(ids)) == 10
     shared = ResponseCache(cache)
     assert len(shared) > 0 and shared.paid_twice() == 0, "a request was paid twice"
+    assert server.counts["ok"] == len(shared), "the server answered a request more than once"
 
 
 # --- 5. a response cache that vanishes or cannot be written ------------------------------------------------

@@ -165,7 +165,7 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str])
     assert merged.returncode == 0, merged.stderr
 
     for name in ("episodes.jsonl", "metrics.json"):
-        whole = (eval_dir(compose(one), SPLIT) / name).read_bytes()
+        whole = (eval_dir(compose([*one, f"eval.limit={LIMIT}"]), SPLIT) / name).read_bytes()
         assert (eval_dir(compose(sharded), SPLIT) / name).read_bytes() == whole, name
 
     # both jobs (and the resumed one) recorded into one cache exactly the requests one process asks, each paid once
