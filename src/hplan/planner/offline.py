@@ -27,7 +27,7 @@ from __future__ import annotations
 import re
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -343,7 +343,7 @@ class InContextLearner:
         """The example's steps with its objects replaced by the query's; a step the new object cannot take
         (opening a sink: the vocabulary's affordances say so) is left out."""
         sub = self._substitution(prompt, ex)
-        return [replace(s, subgoal=g) for s in ex.steps if (g := _mapped(sub, s.subgoal)) is not None]
+        return [Step(g, s.feedback) for s in ex.steps if (g := _mapped(sub, s.subgoal)) is not None]
 
     def propose(self, prompt: Prompt) -> list[Subgoal]:
         """Candidate next sub-goals, best first: for each example, the step after the longest run of it that

@@ -182,6 +182,7 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
             stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
             if ctx.llm is not None:
                 ctx.llm.backend.flush()  # the answers a record used are on disk before it is
+            written = []
             for episode, result in zip(chunk, results, strict=True):
                 if isinstance(result, LLMCallFailed):
                     result = EpisodeRecord(**episode.ids(), errored=True, error=str(result))
@@ -189,9 +190,11 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
                     if isinstance(result, BudgetExceeded):
                         continue
                     raise result
-                if stop is None:
-                    log.append(written := result.to_dict())
-                    tick(written)
+                written.append(result.to_dict())
+            if stop is None:
+                log.append(*written)  # one write and one fsync for the chunk, each record whole
+                for record in written:
+                    tick(record)
             if stop is not None:
                 raise BudgetExceeded(f"{stop} ({len(log.done)} episodes done, the rest left for a resumed run)")
 
