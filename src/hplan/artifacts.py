@@ -35,36 +35,26 @@ from hplan.errors import UsageError
 from hplan.records import Header, check_version
 
 
-def git_commit() -> str:
-    """The project's commit, or "unknown" outside a git checkout (hplan installed from a wheel)."""
+def _git(*args: str) -> str | None:
+    """What `git <args>` prints in the project's checkout; None outside one (hplan installed from a wheel)."""
     if PROJECT_ROOT is None:
-        return "unknown"
+        return None
     try:
-        out = subprocess.run(
-            ["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
+        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), *args], capture_output=True, text=True, timeout=5)
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return out.stdout.strip() or "unknown"
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def git_commit() -> str:
+    """The project's commit, or "unknown" outside a git checkout."""
+    return (_git("rev-parse", "--short", "HEAD") or "").strip() or "unknown"
 
 
 def git_dirty() -> bool | None:
     """Whether the project's git tree has uncommitted changes (None outside a git checkout)."""
-    if PROJECT_ROOT is None:
-        return None
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(PROJECT_ROOT), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return bool(out.stdout.strip()) if out.returncode == 0 else None
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return None if status is None else bool(status.strip())
 
 
 def header(stage: str, cfg: DictConfig, **extra: Any) -> dict[str, Any]:
