@@ -34,8 +34,8 @@ class RunRecords:
 
 def load(folder: Path) -> RunRecords:
     """The episodes of a finished run folder; anything else is refused with what to name instead."""
-    head, _ = results.episode_records(folder)
-    return RunRecords(Path(folder), head, results.load(folder))
+    head, records = results.episode_records(folder)  # read once, for its header and its frame
+    return RunRecords(Path(folder), head, results.frame(records, results.failure_of(folder)))
 
 
 def both_completed(a: pd.DataFrame, b: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:

@@ -103,14 +103,16 @@ def latest(records: Iterable[EpisodeRecord]) -> dict[str, EpisodeRecord]:
     return {r.episode_id: r for r in records}
 
 
+def failure_of(run_dir: Path | str) -> dict[str, str] | None:
+    """Each episode's failure category, from the run's metrics.json (None where it has none)."""
+    metrics_path = Path(run_dir) / "metrics.json"
+    return read_json(metrics_path, "hplan eval").get("failure_of") if metrics_path.is_file() else None
+
+
 def load(run_dir: Path | str) -> pd.DataFrame:
     """One row per episode of an eval run folder (module docstring: the columns)."""
     _, records = episode_records(run_dir)
-    metrics_path = Path(run_dir) / "metrics.json"
-    failure_of = None
-    if metrics_path.is_file():
-        failure_of = read_json(metrics_path, "hplan eval").get("failure_of")
-    return frame(records, failure_of)
+    return frame(records, failure_of(run_dir))
 
 
 def steps(records: Iterable[EpisodeRecord]) -> pd.DataFrame:

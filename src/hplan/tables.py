@@ -143,7 +143,10 @@ class Run:
     def records(self) -> pd.DataFrame | None:
         """The run's episodes (hplan.results.load of episodes.jsonl beside metrics.json), for paired tests;
         None without."""
-        return results.load(self.path.parent) if self.path.with_name("episodes.jsonl").is_file() else None
+        if not self.path.with_name("episodes.jsonl").is_file():
+            return None
+        _, records = results.episode_records(self.path.parent)
+        return results.frame(records, self.metrics.get("failure_of"))  # metrics.json, read once by load_run
 
     def figures(self, task_type: str | None = None) -> dict[str, Any]:
         """metrics.json's figures overall, or of one task type ({} where it has none)."""

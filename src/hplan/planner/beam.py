@@ -202,44 +202,50 @@ class EpisodePrompts:
         generator = self.planner.generator
         growing = [node for node in beam if not node.ended]
         proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
-        for depth in range(self.planner.depth):
-            pairs = [(node, action) for node, actions in zip(growing, proposals, strict=True) for action in actions]
-            results = await asyncio.gather(
-                *(generator.predict(self, self.query(pddl, seen, node.steps), a) for node, a in pairs)
-            )
-            imagined = iter(results)
-            children: dict[tuple[Step, ...], Node | Subgoal] = {}  # in the order a sequential search meets them
-            for node in beam:
-                if node.ended:
-                    children.setdefault(node.steps, node)
-                for action in () if node.ended else proposals[growing.index(node)]:
-                    children.setdefault((*node.steps, Step(action, next(imagined))), node.first or action)
-            new = [steps for steps, c in children.items() if not isinstance(c, Node)]
-            valuing = asyncio.gather(*(self.value(pddl, seen, st) for st in new))
-            firsts = {c.first if isinstance(c, Node) else c for c in children.values()}
-            if len(firsts) == 1 and None not in firsts and not settled.done():
-                settled.set_result(firsts.pop())
-            ahead = {}
-            if depth + 1 < self.planner.depth and len(children) <= self.planner.breadth:
-                for steps in children:  # all stay in the beam: their proposals need no values
-                    if not (steps and steps[-1].subgoal.action == "Stop"):
-                        part = self.using(self.calls.part())
-                        ahead[steps] = (part.calls, asyncio.ensure_future(part.propose(pddl, seen, steps)))
-            values = dict(zip(new, await valuing, strict=True))
-            nodes = [c if isinstance(c, Node) else Node(st, c, values[st]) for st, c in children.items()]
-            if not nodes:
-                break
-            ranked = sorted(nodes, key=lambda n: -n.value)  # stable: earlier proposals win ties
-            trace.append([Candidate([str(s.subgoal) for s in n.steps[len(history) :]], n.value) for n in ranked])
-            beam = ranked[: self.planner.breadth]
-            if depth + 1 == self.planner.depth:
-                break
-            growing = [node for node in beam if not node.ended]
-            if ahead:
-                for node in growing:  # their calls listed in the order a sequential search makes them
-                    self.calls.attach(ahead[node.steps][0])
-                proposals = [await ahead[node.steps][1] for node in growing]
-            else:
-                proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+        ahead: dict[tuple[Step, ...], tuple[Calls, asyncio.Future]] = {}
+        try:
+            for depth in range(self.planner.depth):
+                pairs = [(node, action) for node, actions in zip(growing, proposals, strict=True) for action in actions]
+                results = await asyncio.gather(
+                    *(generator.predict(self, self.query(pddl, seen, node.steps), a) for node, a in pairs)
+                )
+                imagined = iter(results)
+                children: dict[tuple[Step, ...], Node | Subgoal] = {}  # in the order a sequential search meets them
+                for node in beam:
+                    if node.ended:
+                        children.setdefault(node.steps, node)
+                    for action in () if node.ended else proposals[growing.index(node)]:
+                        children.setdefault((*node.steps, Step(action, next(imagined))), node.first or action)
+                new = [steps for steps, c in children.items() if not isinstance(c, Node)]
+                valuing = asyncio.gather(*(self.value(pddl, seen, st) for st in new))
+                firsts = {c.first if isinstance(c, Node) else c for c in children.values()}
+                if len(firsts) == 1 and None not in firsts and not settled.done():
+                    settled.set_result(firsts.pop())
+                ahead = {}
+                if depth + 1 < self.planner.depth and len(children) <= self.planner.breadth:
+                    for steps in children:  # all stay in the beam: their proposals need no values
+                        if not (steps and steps[-1].subgoal.action == "Stop"):
+                            part = self.using(self.calls.part())
+                            ahead[steps] = (part.calls, asyncio.ensure_future(part.propose(pddl, seen, steps)))
+                values = dict(zip(new, await valuing, strict=True))
+                nodes = [c if isinstance(c, Node) else Node(st, c, values[st]) for st, c in children.items()]
+                if not nodes:
+                    break
+                ranked = sorted(nodes, key=lambda n: -n.value)  # stable: earlier proposals win ties
+                trace.append([Candidate([str(s.subgoal) for s in n.steps[len(history) :]], n.value) for n in ranked])
+                beam = ranked[: self.planner.breadth]
+                if depth + 1 == self.planner.depth:
+                    break
+                growing = [node for node in beam if not node.ended]
+                if ahead:
+                    for node in growing:  # their calls listed in the order a sequential search makes them
+                        self.calls.attach(ahead[node.steps][0])
+                    proposals = [await ahead[node.steps][1] for node in growing]
+                else:
+                    proposals = await asyncio.gather(*(self.propose(pddl, seen, node.steps) for node in growing))
+        finally:  # a search that fails or is cancelled takes its look-ahead calls with it
+            for _, task in ahead.values():
+                task.cancel()
+            await asyncio.gather(*(task for _, task in ahead.values()), return_exceptions=True)
         if not settled.done():
             settled.set_result(beam[0].first if beam and beam[0].first else STOP)

@@ -43,7 +43,7 @@ from hplan.errors import Interrupted, RunFailed, UsageError
 from hplan.evidence import evidence
 from hplan.llm.backends import BudgetExceeded, LLMCallFailed
 from hplan.llm.client import LLM
-from hplan.models import Models
+from hplan.models import Models, backend_class
 from hplan.planner import hindsight
 from hplan.planner.base import Context, Planner, run_episode
 from hplan.planner.examples import Library, build_library
@@ -162,17 +162,22 @@ def ready(llm: LLM | None) -> None:
         llm.backend.check()
 
 
-def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planner, ctx: Context, tick: Tick) -> None:
-    """Run `todo` (up to eval.concurrency at once) and append each record whole, in episode order.
+def run_all(
+    cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planner, ctx: Context, tick: Tick
+) -> list[EpisodeRecord]:
+    """Run `todo` (up to eval.concurrency at once) and append each record whole, in episode order; the
+    records appended.
 
     An episode whose LLM calls exhaust their retries is recorded as errored (not as a task failure). The
     budget guard and Ctrl-C stop the run cleanly: the episodes in flight are dropped whole, to be rerun
     when the same command resumes."""
     env = environment(cfg)
-    if ctx.llm is not None and ctx.library is not None:
+    if todo and ctx.llm is not None and ctx.library is not None:
         tasks = [e.task_desc for e in todo]
         ctx.library.prepare(tasks)
         ctx.llm.backend.prepare([*tasks, *ctx.library.texts()])
+
+    appended: list[EpisodeRecord] = []
 
     async def main() -> None:
         size = cfg.eval.concurrency
@@ -182,7 +187,7 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
             stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
             if ctx.llm is not None:
                 ctx.llm.backend.flush()  # the answers a record used are on disk before it is
-            written = []
+            kept = []
             for episode, result in zip(chunk, results, strict=True):
                 if isinstance(result, LLMCallFailed):
                     result = EpisodeRecord(**episode.ids(), errored=True, error=str(result))
@@ -190,18 +195,20 @@ def run_all(cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planne
                     if isinstance(result, BudgetExceeded):
                         continue
                     raise result
-                written.append(result.to_dict())
-            if stop is None:
-                log.append(*written)  # one write and one fsync for the chunk, each record whole
-                for record in written:
-                    tick(record)
+                kept.append(result)
             if stop is not None:
                 raise BudgetExceeded(f"{stop} ({len(log.done)} episodes done, the rest left for a resumed run)")
+            written = [r.to_dict() for r in kept]
+            log.append(*written)  # one write and one fsync for the chunk, each record whole
+            appended.extend(kept)
+            for record in written:
+                tick(record)
 
     try:
         asyncio.run(main())
     except KeyboardInterrupt:
         raise Interrupted(f"stopped by Ctrl-C with {len(log.done)} episodes done in {log.path}") from None
+    return appended
 
 
 # --- collect -----------------------------------------------------------------------------------------
@@ -329,15 +336,14 @@ def evaluate(
         if todo:
             ready(ctx.llm)
         started = time.time()
-        run_all(cfg, todo, log, planner, ctx, tick)
+        have.update((r.episode_id, r) for r in run_all(cfg, todo, log, planner, ctx, tick))  # the latest wins
     order = {e.id: i for i, e in enumerate(eps)}
-    have = latest(parse(EpisodeRecord.from_dict, log.records, log.path))
     records = sorted((r for i, r in have.items() if i in order), key=lambda r: order[r.episode_id])
     scored(records, out)
     totals = models.totals()
     # what the LLM layer absorbed in this run (always 0 with the offline backend)
     faults = {"retries": totals.retries if totals else 0, "failed_calls": totals.failures if totals else 0}
-    metrics = replace(eval_metrics(cfg, split, records, head, models.llm), llm_faults=faults).to_dict()
+    metrics = replace(eval_metrics(cfg, split, records, head), llm_faults=faults).to_dict()
     write_json(out / "metrics.json", metrics)
     write_json(out / "manifest.json", manifest(models, started).to_dict())
     (out / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
@@ -393,7 +399,7 @@ def merge(cfg: DictConfig, split: str) -> dict[str, Any]:
     with run_folder(out, cfg, overwrite=True) as tmp:
         write_jsonl(tmp / "episodes.jsonl", [head, *(r.to_dict() for r in records)])
         faults_sum = {k: sum(f.get(k, 0) for f in faults) for k in ("retries", "failed_calls")}
-        metrics = replace(eval_metrics(cfg, split, records, head, Models(cfg).llm), llm_faults=faults_sum).to_dict()
+        metrics = replace(eval_metrics(cfg, split, records, head), llm_faults=faults_sum).to_dict()
         write_json(tmp / "metrics.json", metrics)
         merged = Manifest(created=_now(), wall_s=walls, git_commit=git_commit(), git_dirty=git_dirty(), merged_shards=n)
         write_json(tmp / "manifest.json", merged.to_dict())
@@ -419,7 +425,10 @@ def manifest(models: Models, started: float) -> Manifest:
     )
 
 
-def eval_metrics(cfg: DictConfig, split: str, records: list[EpisodeRecord], head: dict, llm: LLM) -> Metrics:
+def eval_metrics(cfg: DictConfig, split: str, records: list[EpisodeRecord], head: dict) -> Metrics:
+    """The run's metrics.json; the backend is described from its class, so that a run without LLM calls (the
+    oracle, a merge) builds no backend and opens no cache."""
+    backend, made = backend_class(cfg.llm), Header.from_dict(head)
     beyond = evidence(records, episodes(cfg, split))  # intervals, split size, failure categories: hplan.evidence
     errored = [r.episode_id for r in records if r.errored]
     records = [r for r in records if not r.errored]
@@ -442,7 +451,7 @@ def eval_metrics(cfg: DictConfig, split: str, records: list[EpisodeRecord], head
         split=split,
         planner=cfg.planner.name,
         episodes=len(records),
-        llm={"backend": llm.backend.label, "model": cfg.llm.model, "description": llm.description},
+        llm={"backend": backend.label, "model": cfg.llm.model, "description": backend.describe(cfg.llm)},
         executor=dict(cfg.executor),
         **summarize(scores),
         **beyond,
@@ -457,6 +466,6 @@ def eval_metrics(cfg: DictConfig, split: str, records: list[EpisodeRecord], head
         end_reasons=dict(sorted(Counter(r.end_reason for r in records).items())),
         errored=len(errored),  # episodes whose LLM calls failed past the retry budget: `--retry-errored`
         errored_episodes=errored,
-        git_commit=Header.from_dict(head).git_commit,
-        config_hash=Header.from_dict(head).config_hash,
+        git_commit=made.git_commit,
+        config_hash=made.config_hash,
     )
