@@ -22,7 +22,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-RECORDED = ("eff3704", 119.0)  # that commit's warm-encoder eval of valid_unseen, 2 cores, unloaded
+# that commit's warm-encoder eval of valid_unseen, 2 cores, unloaded (measured in the session that made it;
+# run with --old eff3704 to time it beside the new code instead)
+RECORDED = ("eff3704", 119.0)
 SPLITS = ("valid_seen", "valid_unseen")
 PLANNERS = ("hindsight", "no_adapter", "no_hindsight")
 
@@ -45,7 +47,8 @@ def warm_eval(src: Path, work: Path, name: str, limit: list[str]) -> tuple[float
     runs = work / f"runs-{name}"
     seconds = hplan(src, work, "eval", "--split", "valid_unseen", *limit, f"runs_dir={runs}",
                     f"llm.cache_path={work}/llm-{name}.sqlite")  # fmt: skip
-    return seconds, (runs / "eval/offline/seed0/hindsight-valid_unseen/episodes.jsonl").read_bytes()
+    (folder,) = (runs / "eval/offline/seed0").glob("hindsight-valid_unseen*")  # -first<N> with --limit
+    return seconds, (folder / "episodes.jsonl").read_bytes()
 
 
 def main(old: str | None, limit: int | None) -> None:
@@ -59,7 +62,7 @@ def main(old: str | None, limit: int | None) -> None:
             for split in SPLITS:
                 args = ("eval", "--split", split, *cut, f"planner={planner}")
                 stages[f"eval {planner} {split}"] = hplan(src, work, *args)
-        stages["tables"] = hplan(src, work, "tables", "--table", "table3")
+        stages["tables"] = hplan(src, work, "tables", "--table", "table3", *(["--allow-subset"] if limit else []))
         total = sum(stages.values())
         print(f"make table3 from scratch (offline backend, {limit or 'all'} episodes a split): {total:.0f} s "
               f"[<= 300 s]: " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))  # fmt: skip

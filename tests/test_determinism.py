@@ -1,6 +1,7 @@
 """An offline eval's results depend on nothing but its command (issue 9 item 2, issue 11 §2): from fresh
-caches, a run resumed with a larger --limit, a run killed with SIGKILL after k records and rerun, and runs
-with 1, 2 or 4 threads write the same episodes.jsonl and metrics.json, byte for byte, as one uninterrupted run.
+caches, a run after a shorter one (--limit 3, its own folder, whose episodes are the longer run's first), a
+run killed with SIGKILL after k records and rerun, and runs with 1, 2 or 4 threads write the same
+episodes.jsonl and metrics.json, byte for byte, as one uninterrupted run.
 """
 
 from __future__ import annotations

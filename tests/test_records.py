@@ -234,6 +234,26 @@ def test_a_run_is_readable_by_the_group(oracle_run, alfred_root, cache_dir, tmp_
     )
 
 
+def test_git_dirty_tells_a_changed_tree_from_a_clean_one(tmp_path, monkeypatch):
+    import subprocess
+
+    from hplan import artifacts
+
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    (tmp_path / "tracked.txt").write_text("one\n")
+    subprocess.run([*git, "add", "tracked.txt"], check=True)
+    subprocess.run([*git, "commit", "-qm", "one"], check=True)
+    monkeypatch.setattr(artifacts, "PROJECT_ROOT", tmp_path)
+    assert artifacts.git_dirty() is False
+    (tmp_path / "untracked.txt").write_text("new\n")
+    assert artifacts.git_dirty() is False  # untracked files are not the tree's changes
+    (tmp_path / "tracked.txt").write_text("two\n")
+    assert artifacts.git_dirty() is True
+    monkeypatch.setattr(artifacts, "PROJECT_ROOT", None)
+    assert artifacts.git_dirty() is None and artifacts.git_commit() == "unknown"
+
+
 def test_the_manifest_says_whether_the_tree_was_clean(oracle_run):
     manifest = Manifest.from_dict(json.loads((oracle_run / "manifest.json").read_text()))
     assert manifest.git_dirty in (True, False)  # this checkout is a git tree

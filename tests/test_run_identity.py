@@ -124,7 +124,7 @@ def closed_port() -> int:
 @pytest.mark.parametrize(
     "broken, fixed, words",
     [
-        ([f"llm.api_base=http://127.0.0.1:{closed_port()}/v1"], [], "cannot reach llm.api_base=http://127.0.0.1:"),
+        (["llm.api_base=http://127.0.0.1:{closed}/v1"], [], "cannot reach llm.api_base=http://127.0.0.1:"),
         (["llm.max_cost_usd=5"], ["llm.max_cost_usd=5", "llm.price_in_per_mtok=1", "llm.price_out_per_mtok=2"],
          f"cannot be kept: litellm has no price for {LOCAL}"),
         (["planner=hindsight", "relabel.path=nowhere/hind.jsonl"], ["planner=hindsight"],
@@ -135,6 +135,7 @@ def closed_port() -> int:
 def test_a_run_that_cannot_start_leaves_nothing_behind(base, tmp_path, broken, fixed, words):
     with LoopbackServer(fallback="Act: Stop : NIL") as server:
         args = ["eval", "--limit", "1", *base, *local(server, LOCAL, tmp_path)]
+        broken = [b.format(closed=closed_port()) for b in broken]  # a port closed now, not at collection
         text = refused(hplan(*args, *broken))
         assert words in text
         assert not (tmp_path / "runs").exists()  # no folder, no header, no lock

@@ -519,8 +519,8 @@ def test_tables_command_reads_one_eval_folder_per_pool_seed(tmp_path):
 
 
 def test_the_tables_command_lists_makes_and_refuses_by_the_registry(tmp_path, monkeypatch):
-    """A table registered at run time is listed, made by `hplan tables --table <it>` and priced nowhere it
-    names no planners; an unregistered name is refused with the registered ones."""
+    """A table registered at run time is listed and made by `hplan tables --table <it>`; an unregistered name
+    is refused with the registered ones."""
     from typer.testing import CliRunner
 
     from hplan.cli import app

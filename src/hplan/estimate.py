@@ -45,7 +45,7 @@ from hplan.llm.backends import RECORDING, Request, price_usd, token_counts
 from hplan.llm.cache import ResponseCache, request_key
 from hplan.models import backend_class
 from hplan.planner.offline import OfflineBackend
-from hplan.planner.prompt import parse_messages
+from hplan.planner.prompt import role_of
 from hplan.stages import pipeline
 from hplan.tables import SPLITS, TABLES
 
@@ -184,7 +184,7 @@ class Ledger:
         answer = self.replies.get(request)
         assert answer is not None, "the offline backend caches every answer it gives"
         prompt, reply = token_counts(self.model, request.messages, answer.texts[0])
-        return parse_messages(request.messages).role, prompt, min(reply, request.max_tokens) * request.n
+        return role_of(request.messages[0][1]) or "unknown", prompt, min(reply, request.max_tokens) * request.n
 
     def priced_by(self) -> str:
         per_mtok = [price_usd(self.model, *tokens, self.prices) for tokens in ((10**6, 0), (0, 10**6))]

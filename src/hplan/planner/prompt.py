@@ -67,6 +67,16 @@ def role_text(role: str) -> str:
     return files("hplan").joinpath("prompts", f"{role}.txt").read_text().strip()
 
 
+def role_of(system: str) -> str | None:
+    """The role whose description `system` (a prompt's system message) is; None for another text."""
+    return _roles_by_text().get(system)
+
+
+@cache
+def _roles_by_text() -> dict[str, str]:
+    return {role_text(r): r for r in ROLES}
+
+
 @cache
 def demos(role: str) -> str:
     """The appendix's two hindsight demonstrations of a relabeling role, word for word."""
@@ -204,10 +214,9 @@ class PromptFormatError(ValueError):
 
 def parse_messages(messages: Sequence[tuple[str, str]]) -> Prompt:
     """The `Prompt` a rendering came from, as far as the rendering shows it."""
-    roles = {role_text(r): r for r in ROLES}
-    if len(messages) != 2 or messages[0][1] not in roles:
+    role = role_of(messages[0][1]) if len(messages) == 2 else None
+    if role is None:
         raise PromptFormatError("not a prompt rendered by hplan (unknown system text)")
-    role = roles[messages[0][1]]
     body = messages[1][1]
     if role in HINDSIGHT_ROLES:
         head = f"Here are 2 examples:\n\n{demos(role)}\n\n"

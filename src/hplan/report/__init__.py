@@ -49,7 +49,7 @@ from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
 from hplan.intervals import METRICS
 from hplan.llm.cache import PARAGRAPH, Recorded, ResponseCache
-from hplan.planner.prompt import ROLES, role_text
+from hplan.planner.prompt import role_of
 from hplan.report import plots
 from hplan.tables import Provenance, Run, llm_label
 
@@ -398,9 +398,6 @@ def _section(k: int, run: RunData, row: Mapping[str, Any], episode: Episode | No
     }
 
 
-_ROLE_OF = {role_text(role): role for role in ROLES}  # a request's role, told by its system message
-
-
 class Lines:
     """The report's lines of prompts and replies, each once, by index: `lines.js`, which every page loads."""
 
@@ -422,7 +419,7 @@ def _roles(recorded: Recorded) -> dict[str, str]:
         first = tuple(refs[0][1]) if refs else ()
         if first not in by_first:
             text = PARAGRAPH.join("\n".join(recorded.lines[j] for j in recorded.paragraphs[i]) for i in first)
-            by_first[first] = _ROLE_OF.get(text, "unknown")
+            by_first[first] = role_of(text) or "unknown"
         out[key] = by_first[first]
     return out
 
