@@ -4,7 +4,8 @@ renamed from them (the paper's φ(P), used to relabel hindsight rollouts)."""
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
+from functools import lru_cache
 
 from hplan.alfred.dataset import Trial
 
@@ -50,8 +51,7 @@ class PddlArgs:
 
     def render(self) -> str:
         """The `Predict:` block of the appendix: one `key: value` line per argument, in its order."""
-        values = asdict(self)
-        return "\n".join(f"{k}: {values[k]}" for k in PREDICT_ORDER)
+        return "\n".join(f"{k}: {getattr(self, k)}" for k in PREDICT_ORDER)
 
     def knowledge(self) -> str:
         """The prediction in words, for the actors and the critic ("Your knowledge about this task is: ...")."""
@@ -72,8 +72,10 @@ class PddlArgs:
         return "; ".join(parts) + "." if parts else NOTHING_KNOWN
 
     @classmethod
+    @lru_cache(maxsize=4096)
     def from_knowledge(cls, text: str) -> PddlArgs:
-        """The inverse of `knowledge`: a reader of a rendered prompt gets the arguments back from the words."""
+        """The inverse of `knowledge`: a reader of a rendered prompt gets the arguments back from the words
+        (memoised: every prompt of an episode says the same)."""
         values: dict[str, str | bool] = {}
         for part in text.strip().removesuffix(".").split("; "):
             for pattern, key in _KNOWLEDGE:

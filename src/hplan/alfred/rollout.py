@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import lru_cache
 
 from hplan.alfred.vocab import ACTIONS, INTERACTIONS, type_of_id
 
@@ -23,8 +24,10 @@ class Subgoal:
         return f"{self.action} : {self.target}"
 
     @classmethod
+    @lru_cache(maxsize=4096)
     def parse(cls, text: str) -> Subgoal:
-        """`"PickupObject : Apple"` -> Subgoal; raises ValueError on anything else."""
+        """`"PickupObject : Apple"` -> Subgoal; raises ValueError on anything else (memoised: a run's
+        transcripts name the same few sub-goals again and again)."""
         action, sep, target = (part.strip() for part in text.partition(":"))
         if not sep or action not in ACTIONS or not target:
             raise ValueError(f"not a sub-goal: {text!r} (expected '<Action> : <ObjectType>')")

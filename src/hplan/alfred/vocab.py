@@ -204,15 +204,18 @@ def type_of_id(object_id: str) -> str:
     return fields[0]
 
 
+# the types an action needs its object to be (an action not listed takes any)
+_NEEDS = {
+    "OpenObject": OPENABLE,
+    "CloseObject": OPENABLE,
+    "ToggleObjectOn": TOGGLEABLE,
+    "ToggleObjectOff": TOGGLEABLE,
+    "PickupObject": PICKUPABLE,
+    "PutObject": RECEPTACLES,
+    "SliceObject": SLICEABLE,
+}
+
+
 def affords(action: str, obj_type: str) -> bool:
     """Whether an object of the type can take the action at all (a sink cannot be opened)."""
-    needs = {
-        "OpenObject": OPENABLE,
-        "CloseObject": OPENABLE,
-        "ToggleObjectOn": TOGGLEABLE,
-        "ToggleObjectOff": TOGGLEABLE,
-        "PickupObject": PICKUPABLE,
-        "PutObject": RECEPTACLES,
-        "SliceObject": SLICEABLE,
-    }
-    return action not in needs or obj_type in needs[action]
+    return action not in _NEEDS or obj_type in _NEEDS[action]

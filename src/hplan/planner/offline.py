@@ -91,6 +91,7 @@ class Grounder:
         self.types = list(types)
         self._memo: dict[str, np.ndarray] = {}
         self._mentions: dict[tuple, list[Mention]] = {}
+        self._naming: dict[tuple[str, str], tuple[int, str] | None] = {}
         self.type_vectors = self.vectors([type_phrase(t) for t in self.types])
 
     def prepare(self, texts: Sequence[str]) -> None:
@@ -115,9 +116,9 @@ class Grounder:
         g = self.vectors([p for _, _, p in grams])
         scores = g @ self.type_vectors.T
         index = {t: i for i, t in enumerate(self.types)}
-        for phrase, t in lexicon:
+        for (_, t), vec in zip(lexicon, self.vectors([phrase for phrase, _ in lexicon]), strict=True):
             if t in index:
-                scores[:, index[t]] = np.maximum(scores[:, index[t]], g @ self.vectors([phrase])[0])
+                scores[:, index[t]] = np.maximum(scores[:, index[t]], g @ vec)
         seen_set = set(seen)
         return grams, scores + np.array([SEEN_BONUS if t in seen_set else 0.0 for t in self.types])
 
@@ -161,7 +162,14 @@ class Grounder:
         return self.types[cols[int(scores[:, cols].max(axis=0).argmax())]]
 
     def naming_phrase(self, text: str, obj_type: str) -> tuple[int, str] | None:
-        """(position, phrase) of the phrase of `text` most like the type's name."""
+        """(position, phrase) of the phrase of `text` most like the type's name (memoised: every prompt of
+        an episode shows the same examples)."""
+        key = (text, obj_type)
+        if key not in self._naming:
+            self._naming[key] = self._naming_phrase(text, obj_type)
+        return self._naming[key]
+
+    def _naming_phrase(self, text: str, obj_type: str) -> tuple[int, str] | None:
         grams = _ngrams(text)
         if not grams:
             return None
@@ -343,7 +351,7 @@ class InContextLearner:
         """The example's steps with its objects replaced by the query's; a step the new object cannot take
         (opening a sink: the vocabulary's affordances say so) is left out."""
         sub = self._substitution(prompt, ex)
-        return [Step(g, s.feedback) for s in ex.steps if (g := _mapped(sub, s.subgoal)) is not None]
+        return [s if g is s.subgoal else Step(g, s.feedback) for s in ex.steps if (g := _mapped(sub, s.subgoal))]
 
     def propose(self, prompt: Prompt) -> list[Subgoal]:
         """Candidate next sub-goals, best first: for each example, the step after the longest run of it that
@@ -468,10 +476,12 @@ def _shape(p: PddlArgs | None) -> tuple[str, bool, bool, tuple[str, ...]]:
 def _next_after(history: list[tuple[Subgoal, bool]], steps: list[tuple[Subgoal, bool]]) -> tuple[Subgoal | None, int]:
     """The example step after the longest run of `steps` that ends `history`, with the run's length; if no
     run matches, the step after `history`'s successful sub-goals matched in order (length 0)."""
+    # a run ending history[-1] ends where the example has that step (with a step after it)
+    ends = [i for i in range(len(steps) - 1) if steps[i] == history[-1]] if history else []
     for k in range(min(len(history), len(steps) - 1), 0, -1):
-        for j in range(len(steps) - k):
-            if steps[j : j + k] == history[-k:]:
-                return steps[j + k][0], k
+        for i in ends:
+            if i + 1 >= k and steps[i + 1 - k : i + 1] == history[-k:]:
+                return steps[i + 1][0], k
     if not history:
         return (steps[0][0], 0) if steps else (None, 0)
     plan = [g for g, ok in steps if ok]
@@ -495,8 +505,9 @@ def _achieved(steps: Sequence[Step]) -> list[Subgoal]:
 
 
 def _mapped(sub: dict[str, str], g: Subgoal) -> Subgoal | None:
-    """`g` with its object substituted, or None when the new object cannot take the action."""
+    """`g` (a sub-goal read from a prompt: no instance) with its object substituted, or None when the new
+    object cannot take the action."""
     target = sub.get(g.target, g.target)
-    if target != g.target and not affords(g.action, target):
-        return None
-    return Subgoal(g.action, target)
+    if target == g.target:
+        return g
+    return Subgoal(g.action, target) if affords(g.action, target) else None
