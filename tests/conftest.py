@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
 import signal
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,17 @@ from hplan.alfred.dataset import Episode, load_episodes
 from hplan.config import PROJECT_ROOT, compose
 
 DATA_ROOT = Path(os.environ.get("HPLAN_ALFRED_ROOT", PROJECT_ROOT.parent / "shared" / "alfred"))
+# pytest-xdist's workers start with COLUMNS=80 and LINES=24 (execnet sets them); without them, as in one
+# process, the CLI's console reads each test's own terminal size (CliRunner's env) instead of a fixed 80
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for name in ("COLUMNS", "LINES"):
+        os.environ.pop(name, None)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The slow tests first: under pytest-xdist the longest start at once, and the short ones fill the
+    workers in around them."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")
@@ -26,9 +39,33 @@ def alfred_root() -> Path:
     return DATA_ROOT
 
 
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder the whole test run shares: under pytest-xdist the parent of every worker's own base
+    folder, else the session's base folder."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def built_once(tmp_path_factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None]) -> Path:
+    """A folder `build` fills once for the whole test run: the first xdist worker to get here builds it while
+    the others wait on its lock; a build that failed part way is redone."""
+    root = shared(tmp_path_factory) / name
+    with (root.parent / f"{name}.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / ".built").is_file():
+            shutil.rmtree(root, ignore_errors=True)
+            root.mkdir()
+            build(root)
+            (root / ".built").touch()
+    return root
+
+
 @pytest.fixture(scope="session")
 def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tmp_path_factory.mktemp("cache")
+    """The data and encoder caches, shared by every test (and xdist worker) of the run."""
+    path = shared(tmp_path_factory) / "cache"
+    path.mkdir(exist_ok=True)
+    return path
 
 
 @pytest.fixture(scope="session")
@@ -67,28 +104,45 @@ def mini_root(alfred_root: Path, dest: Path, tasks: list[str], split: str = "val
     return dest
 
 
-@pytest.fixture(scope="session")
-def base(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
-    """Overrides for a small, isolated pipeline (its own pool, caches and runs): the pool, a collection on
-    14 pool tasks (two of each type) and their relabeling, made once for the session."""
-    from hplan.stages import pipeline
+def _pipeline(alfred_root: Path, cache_dir: Path, root: Path) -> list[str]:
+    """Overrides naming a pool, a collection on 14 pool tasks (two of each type) and their hindsight pool
+    under `root`, with the data and encoder caches."""
+    return [
+        f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
+        f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
+        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14",
+    ]  # fmt: skip
 
-    work = tmp_path_factory.mktemp("pipeline")
-    overrides = [
-        f"data.root={alfred_root}",
-        f"data.cache_dir={cache_dir}",
-        f"runs_dir={work / 'runs'}",
-        f"pool.path={work / 'gt.jsonl'}",
-        f"relabel.path={work / 'hind.jsonl'}",
-        f"llm.cache_path={work / 'llm.sqlite'}",
-        f"encoder.cache_dir={cache_dir / 'encoders'}",
-        "collect.limit=14",
-    ]
-    cfg = compose(overrides)
-    pipeline.make_pool(cfg)
-    pipeline.collect(cfg)
-    pipeline.relabel(cfg)
-    return overrides
+
+@pytest.fixture(scope="session")
+def pipeline_root(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The pool, collection and hindsight pool, made once for the whole test run with `hplan pool`, `collect`
+    and `relabel` as a user types them. Read-only: the fixtures below give each user its own response cache."""
+    from typer.testing import CliRunner
+
+    from hplan.cli import app
+
+    def build(root: Path) -> None:
+        for command in ("pool", "collect", "relabel"):
+            result = CliRunner().invoke(app, [command, *_pipeline(alfred_root, cache_dir, root)])
+            assert result.exit_code == 0, result.output
+
+    return built_once(tmp_path_factory, "pipeline", build)
+
+
+def _own_cache(overrides: list[str], cache: Path) -> list[str]:
+    """The overrides with a copy of the pipeline's response cache (its collect and relabel answers) at `cache`."""
+    shutil.copy(compose(overrides).llm.cache_path, cache)
+    return [*overrides, f"llm.cache_path={cache}"]
+
+
+@pytest.fixture(scope="session")
+def base(alfred_root, cache_dir, pipeline_root, tmp_path_factory) -> list[str]:
+    """Overrides for a small, isolated pipeline: the shared pool, collection and hindsight pool, with this
+    session's own runs folder and response cache."""
+    work = tmp_path_factory.mktemp("base")
+    return _own_cache([*_pipeline(alfred_root, cache_dir, pipeline_root), f"runs_dir={work / 'runs'}"],
+                      work / "llm.sqlite")  # fmt: skip
 
 
 @pytest.fixture
@@ -113,24 +167,11 @@ def records(path: Path) -> list[dict]:
 
 
 @pytest.fixture(scope="session")
-def cli_pipeline(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
-    """A pool, 14 collected rollouts and their hindsight pool, made once for the session with `hplan pool`,
-    `collect` and `relabel` as a user types them (the modules that run the CLI share them): their root and the
-    overrides that point at them."""
-    from typer.testing import CliRunner
-
-    from hplan.cli import app
-
-    root = tmp_path_factory.mktemp("cli-pipeline")
-    common = [
-        f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
-        f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
-        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14",
-    ]  # fmt: skip
-    for command in ("pool", "collect", "relabel"):
-        result = CliRunner().invoke(app, [command, *common])
-        assert result.exit_code == 0, result.output
-    return root, common
+def cli_pipeline(alfred_root: Path, cache_dir: Path, pipeline_root: Path, tmp_path_factory) -> list[str]:
+    """Overrides for the shared pool, collection and hindsight pool with a response cache of their own, for
+    the modules that run the CLI (each names its own runs folder)."""
+    own = tmp_path_factory.mktemp("cli-pipeline") / "llm.sqlite"
+    return _own_cache(_pipeline(alfred_root, cache_dir, pipeline_root), own)
 
 
 def episode_record(goal: tuple[int, int] | None = (0, 1), **fields):

@@ -1,12 +1,14 @@
 """An offline eval's results depend on nothing but its command (issue 9 item 2, issue 11 §2): from fresh
-caches, a run after a shorter one (--limit 3, its own folder, whose episodes are the longer run's first), a
-run killed with SIGKILL after k records and rerun, and runs with 1, 2 or 4 threads write the same
-episodes.jsonl and metrics.json, byte for byte, as one uninterrupted run.
+caches, runs with 1, 2 or 4 threads write the same episodes.jsonl and metrics.json, byte for byte; and with
+fresh response caches (the encoder's vectors, already shown not to depend on threads, copied from the first
+run), so do a run after a shorter one (--limit 3, its own folder, whose episodes are the longer run's first)
+and a run killed with SIGKILL after k records and rerun.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -67,6 +69,8 @@ def test_results_do_not_depend_on_resumes_kills_or_threads(data, tmp_path):
         finish(hplan_eval(data, tmp_path / f"threads-{threads}", LIMIT, threads))
         assert results(tmp_path / f"threads-{threads}") == whole, f"{threads} threads vs 2"
 
+    for work in ("longer", "killed"):
+        shutil.copytree(tmp_path / "whole" / "encoders", tmp_path / work / "encoders")
     finish(hplan_eval(data, tmp_path / "longer", 3))  # a run of its own, beside the longer one's
     finish(hplan_eval(data, tmp_path / "longer", LIMIT))
     assert results(tmp_path / "longer") == whole, "--limit 3, then --limit 12"

@@ -170,7 +170,7 @@ def test_a_damaged_middle_line_is_named_and_repair_keeps_every_good_record(tmp_p
 
 
 def test_an_eval_resumes_a_log_that_lost_its_last_newline(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     args = [*common, f"eval.dir={tmp_path}"]
     assert hplan("eval", "--limit", "4", *args).exit_code == 0
     log = tmp_path / "hindsight-valid_unseen-first4" / "episodes.jsonl"
@@ -190,7 +190,7 @@ def _eval(common: list[str], eval_dir: Path, cache: Path, limit: int = 10) -> li
 
 
 def test_a_second_eval_on_a_run_folder_being_written_is_refused(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     log = tmp_path / "hindsight-valid_unseen-first10" / "episodes.jsonl"
     JsonlLog(log, HEAD, expected=10)  # this process now writes that run
     done = subprocess.run(_eval(common, tmp_path, tmp_path / "llm.sqlite"), capture_output=True, text=True)
@@ -204,7 +204,7 @@ def test_a_second_eval_on_a_run_folder_being_written_is_refused(cli_pipeline, tm
 def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(cli_pipeline, tmp_path):
     """Paid answers (a litellm backend, served over HTTP; the offline learner's are free and never claimed):
     three runs sharing one response cache ask the server each distinct request once."""
-    _, common = cli_pipeline
+    common = cli_pipeline
     from hplan.llm.server import LoopbackServer
     from hplan.planner.offline import VERSION
 
@@ -232,7 +232,7 @@ def test_two_evals_at_once_record_each_episode_once_and_pay_each_request_once(cl
 
 
 def test_deleting_the_cache_under_a_run_stops_it(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     cache = tmp_path / "doomed.sqlite"
     log = tmp_path / "hindsight-valid_unseen-first60" / "episodes.jsonl"
     proc = subprocess.Popen(_eval(common, tmp_path, cache, limit=60), stdout=subprocess.DEVNULL,
@@ -247,13 +247,13 @@ def test_deleting_the_cache_under_a_run_stops_it(cli_pipeline, tmp_path):
 
 
 def test_a_directory_as_the_cache_is_a_clean_error(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     result = hplan("eval", "--limit", "1", *common, f"llm.cache_path={tmp_path}", f"eval.dir={tmp_path / 'e'}")
     assert result.exit_code == 2 and f"{tmp_path} is a directory" in result.output
 
 
 def test_a_read_only_cache_is_a_clean_error(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     cache = tmp_path / "ro.sqlite"
     ResponseCache(cache).close()
     with read_only(cache):
@@ -280,7 +280,7 @@ class read_only:
 
 
 def test_an_eval_without_its_key_stops_at_once(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     args = ["eval", "--limit", "2", *common, "planner=llm_planner", "llm=gpt-4-turbo",
             f"llm.cache_path={tmp_path / 'llm.sqlite'}", f"eval.dir={tmp_path}"]  # fmt: skip
     result = runner.invoke(app, args, env={"OPENAI_API_KEY": None})

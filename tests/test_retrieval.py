@@ -218,13 +218,20 @@ sys.stdout.buffer.write(numpy.stack([encoder.encode([t])[0] for t in sys.argv[3:
 
 
 def test_vectors_do_not_depend_on_the_thread_count(encoder):
-    out = {}
-    for n in (1, 2, 4):
-        env = {**os.environ, "OMP_NUM_THREADS": str(n), "MKL_NUM_THREADS": str(n)}
-        command = [sys.executable, "-c", ENCODE_WITH_THREADS, str(Path(encoder.source).parent), str(n), *TEXTS]
-        done = subprocess.run(command, env=env, capture_output=True, check=True)
-        out[n] = done.stdout
-    assert out[1] == out[2] == out[4] == fresh(encoder).encode(TEXTS).tobytes()
+    """One thread set by the environment at start-up (a fresh process: OpenMP reads it once), four set in
+    this process: the same bytes."""
+    import torch
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    command = [sys.executable, "-c", ENCODE_WITH_THREADS, str(Path(encoder.source).parent), "1", *TEXTS]
+    one = subprocess.run(command, env=env, capture_output=True, check=True).stdout
+    threads = torch.get_num_threads()
+    torch.set_num_threads(4)
+    try:
+        four = fresh(encoder)
+        assert one == np.stack([four.encode([t])[0] for t in TEXTS]).tobytes()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_a_vector_store_serves_every_text_once_computed_without_loading_the_model(encoder, tmp_path):

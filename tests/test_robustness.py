@@ -18,6 +18,7 @@ from conftest import hears_ctrl_c
 from typer.testing import CliRunner
 
 from hplan.cli import app
+from hplan.config import compose
 from hplan.llm.cache import ResponseCache
 from hplan.llm.server import Faults, LoopbackServer
 
@@ -34,7 +35,7 @@ def run_dir(runs: Path, limit: int, planner: str = "hindsight", split: str = "va
 
 
 def test_same_command_twice_gives_identical_files(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     outs = []
     for name, concurrency in (("a", 4), ("b", 4), ("c", 1)):
         runs = tmp_path / name
@@ -54,7 +55,7 @@ def _eval_cmd(common: list[str], runs: Path, cache: Path, limit: int) -> list[st
 
 @pytest.mark.slow
 def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     limit = 24
     whole = tmp_path / "whole"
     done = subprocess.run(_eval_cmd(common, whole, tmp_path / "whole.sqlite", limit), capture_output=True, text=True)
@@ -88,15 +89,14 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(cli_pipeline, t
 @pytest.fixture(scope="module")
 def recorded(cli_pipeline, tmp_path_factory):
     """The offline answers of a 100-episode LLM-Planner eval (few calls an episode), to serve over HTTP."""
-    _, common = cli_pipeline
+    common = cli_pipeline
     runs = tmp_path_factory.mktemp("recorded")
     result = hplan(
         "eval", "--limit", "100", *common, "planner=llm_planner", f"runs_dir={runs}", f"eval.dir={runs}/eval/offline"
     )
     assert result.exit_code == 0, result.output
-    root, _ = cli_pipeline
     metrics = json.loads((run_dir(runs, 100, "llm_planner") / "metrics.json").read_text())
-    return ResponseCache(root / "llm.sqlite").answers(), metrics
+    return ResponseCache(compose(common).llm.cache_path).answers(), metrics
 
 
 def _remote(common: list[str], base_url: str, runs: Path, *extra: str) -> list[str]:
@@ -108,7 +108,7 @@ def _remote(common: list[str], base_url: str, runs: Path, *extra: str) -> list[s
 
 @pytest.mark.slow
 def test_a_100_episode_eval_survives_injected_faults(cli_pipeline, recorded, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     answers, clean = recorded
     faults = Faults(rate_limit_rate=0.08, error_rate=0.08, malformed_rate=0.03, empty_rate=0.03, reset_rate=0.03,
                     timeout_rate=0.01, wrong_format_rate=0.02, retry_after_s=0.01, stall_s=3.0, seed=3)  # fmt: skip
@@ -153,7 +153,7 @@ def test_a_100_episode_eval_survives_injected_faults(cli_pipeline, recorded, tmp
 
 @pytest.mark.slow
 def test_budget_guard_stops_and_a_bigger_budget_finishes(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     runs = tmp_path / "budget"
     with LoopbackServer(fallback="Act: Stop : NIL") as server:
         args = [*common, "llm=openai_compatible", "llm.model=openai/gpt-4-turbo", f"llm.api_base={server.base_url}",
@@ -170,7 +170,7 @@ def test_budget_guard_stops_and_a_bigger_budget_finishes(cli_pipeline, tmp_path)
 
 
 def test_shards_merge_into_the_whole_run(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     whole, sharded = tmp_path / "whole", tmp_path / "sharded"
     assert hplan("eval", "--limit", "9", *common, f"eval.dir={whole}").exit_code == 0
     for i in range(3):
@@ -195,7 +195,7 @@ def test_shards_merge_into_the_whole_run(cli_pipeline, tmp_path):
 
 @pytest.mark.slow
 def test_joblib_sweep_over_two_shards(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     out = tmp_path / "sweep"
     args = [*common, f"runs_dir={tmp_path}", f"eval.dir={out}", "eval.limit=6", "eval.num_shards=2", "eval.shard=0,1",
             "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]  # fmt: skip
@@ -215,12 +215,12 @@ def _usage_error(result, *words: str) -> None:
 
 
 def test_a_pool_from_another_config_is_refused(cli_pipeline):
-    _, common = cli_pipeline
+    common = cli_pipeline
     _usage_error(hplan("pool", *common, "pool.seed=1"), "another config", "gt.jsonl")
 
 
 def test_a_corrupted_cache_is_named(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     bad = tmp_path / "bad.sqlite"
     bad.write_bytes(b"this is not a database" * 100)
     _usage_error(hplan("eval", "--limit", "1", *common, f"llm.cache_path={bad}", f"eval.dir={tmp_path}"),
@@ -237,19 +237,19 @@ def test_a_corrupted_cache_is_named(cli_pipeline, tmp_path):
     ],
 )
 def test_invalid_overrides(cli_pipeline, tmp_path, override, words):
-    _, common = cli_pipeline
+    common = cli_pipeline
     _usage_error(hplan("eval", *common, override, f"eval.dir={tmp_path}"), "invalid config", *words)
 
 
 def test_unknown_model_without_api_base(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     result = hplan("eval", "--limit", "1", *common, "llm=openai_compatible", "llm.api_base=null",
                    "llm.model=no-such-model-anywhere", f"eval.dir={tmp_path}")  # fmt: skip
     _usage_error(result, "unknown LLM model", "api_base")
 
 
 def test_read_only_runs_dir(cli_pipeline, tmp_path):
-    _, common = cli_pipeline
+    common = cli_pipeline
     target = Path("/proc/hplan-runs")  # writable by nobody, root included
     _usage_error(hplan("eval", "--limit", "1", *common, f"eval.dir={target}"), "cannot write", str(target))
     assert not target.exists()
@@ -278,7 +278,7 @@ class Gated(LoopbackServer):
 def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
     """The answers come over HTTP from a server that holds every request after the 20th until the test lets
     them through: the run is stopped part way whatever the machine's speed."""
-    _, common = cli_pipeline
+    common = cli_pipeline
     from hplan.planner.offline import VERSION
 
     runs = tmp_path / "interrupted"
