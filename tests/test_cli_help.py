@@ -134,9 +134,12 @@ def test_version():
     assert importlib.metadata.version("hplan") == hplan.__version__  # pyproject reads the same one
 
 
-def test_shell_completion():
+def test_shell_completion(monkeypatch):
+    """The script for the shell named, whichever shell runs the tests (with shellingham installed, typer would
+    otherwise detect the calling shell, `sh` under make, and ignore the name)."""
+    monkeypatch.setenv("_TYPER_COMPLETE_TEST_DISABLE_SHELL_DETECTION", "1")
     script = hplan_cli("--show-completion", "bash")
-    assert script.exit_code == 0 and "_HPLAN_COMPLETE=complete_bash" in script.output
+    assert script.exit_code == 0 and "_HPLAN_COMPLETE=complete_bash" in script.output, script.output
     env = {"_HPLAN_COMPLETE": "complete_bash", "COMP_WORDS": "hplan con", "COMP_CWORD": "1"}
     assert hplan_cli(env=env).output.split() == ["config"]
     env = {"_HPLAN_COMPLETE": "complete_bash", "COMP_WORDS": "hplan replay --li", "COMP_CWORD": "2"}

@@ -100,9 +100,11 @@ class CacheLost(HplanError):
 
 
 @lru_cache(maxsize=256)  # a request is looked up, then recorded: its key is computed once
+@lru_cache(maxsize=1024)
 def request_key(request: Request) -> str:
     """The sha256 of the request's canonical JSON. `openai/x` and `x` are one request on the wire (litellm
-    sends both as `x`), so the prefix is dropped; the api_base is not part of a request."""
+    sends both as `x`), so the prefix is dropped; the api_base is not part of a request. Memoised: the cache's
+    look-up, its record and the caller's reply each need the key of the same request."""
     payload = {
         "model": request.model.removeprefix("openai/"),
         "messages": [[role, content] for role, content in request.messages],
@@ -131,7 +133,7 @@ class ResponseCache:
         except sqlite3.DatabaseError as error:
             raise self._unreadable(error) from None
         self._identity = _identity(self.path)
-        self._ids: dict[tuple[str, bytes | str], int] = {}  # the ids of the paragraphs (by digest) and lines committed
+        self._ids: dict[tuple[str, str], int] = {}  # the ids of the paragraphs and lines committed, by their text
 
     def _connect(self) -> sqlite3.Connection:
         """The cache opened to read and write (created when missing), or a clear error for a path that cannot
@@ -265,12 +267,12 @@ class ResponseCache:
             return found
 
         def paragraph_id(text: str) -> int:
-            digest = hashlib.blake2b(text.encode(), digest_size=16).digest()
-            if (found := self._ids.get(("paragraph", digest), new.get(("paragraph", digest)))) is None:
+            if (found := self._ids.get(("paragraph", text), new.get(("paragraph", text)))) is None:
+                digest = hashlib.blake2b(text.encode(), digest_size=16).digest()
                 lines = json.dumps([line_id(line) for line in text.split("\n")], separators=(",", ":"))
                 self._db.execute("INSERT OR IGNORE INTO paragraphs (digest, lines) VALUES (?, ?)", (digest, lines))
                 found = self._db.execute("SELECT id FROM paragraphs WHERE digest = ?", (digest,)).fetchone()[0]
-                new[("paragraph", digest)] = found
+                new[("paragraph", text)] = found
             return found
 
         refs = [[role, [paragraph_id(p) for p in content.split(PARAGRAPH)]] for role, content in messages]

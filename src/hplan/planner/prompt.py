@@ -235,13 +235,12 @@ def parse_messages(messages: Sequence[tuple[str, str]]) -> Prompt:
         n = int(m.group(1))
         query_lines = query_lines[:-1]
     query = _sample(role, query_lines)
-    text = "\n".join(line for b in blocks for line in b)
     return Prompt(
         role,
         examples,
         query,
-        knowledge="Your knowledge about this task is:" in text or CRITIC_CLOSE in text,
-        instructions="Step-by-step instructions:" in text,
+        knowledge="Your knowledge about this task is:" in body or CRITIC_CLOSE in body,
+        instructions="Step-by-step instructions:" in body,
         n=n,
     )
 
