@@ -111,6 +111,29 @@ def test_faulty_server_loses_and_duplicates_nothing(tmp_path):
     assert rerun.totals.cache_hits == len(answered) and all(isinstance(r, Completion) for r in again)
 
 
+def test_a_client_that_hangs_up_before_its_reply_prints_nothing(capfd):
+    """A client gone before the server replies (its timeout ran out while a reply stalled): the server drops
+    the connection without a traceback."""
+    import socket
+    import struct
+
+    body = json.dumps({"model": "offline", "messages": [{"role": "user", "content": "hi"}]}).encode()
+    with LoopbackServer(fallback="Act: Stop : NIL", faults=Faults(latency_s=0.5)) as srv:
+        host, port = srv.base_url.removeprefix("http://").removesuffix("/v1").split(":")
+        client = socket.create_connection((host, int(port)))
+        client.sendall(b"POST /v1/chat/completions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                       b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
+        client.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+        client.close()  # a reset, while the server waits out its latency
+        handlers = lambda: [t for t in threading.enumerate() if "process_request_thread" in t.name]  # noqa: E731
+        deadline = time.monotonic() + 60  # a safety net: the event waited on is the handler's end
+        while (srv.counts["ok"] == 0 or handlers()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert srv.counts["ok"] == 1 and not handlers()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Broken pipe" not in err and "reset" not in err.lower(), err
+
+
 def test_retries_run_out_into_a_failure():
     with LoopbackServer(fallback="x", faults=Faults(error_rate=1.0)) as srv:
         llm = backend(srv, max_retries=2)

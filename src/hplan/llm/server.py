@@ -277,13 +277,19 @@ def _handler_for(server: LoopbackServer) -> type[BaseHTTPRequestHandler]:
             self._send(status, headers, payload)
 
         def _send(self, status: int, headers: dict[str, str], body: bytes) -> None:
-            self.send_response(status)
-            self.send_header("Content-Type", "application/json")
-            self.send_header("Content-Length", str(len(body)))
-            for name, value in headers.items():
-                self.send_header(name, value)
-            self.end_headers()
-            self.wfile.write(body)
+            """The reply; a client that hung up first (its timeout ran out while a reply stalled) is no error
+            of the server's: the connection is closed, nothing printed."""
+            try:
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                for name, value in headers.items():
+                    self.send_header(name, value)
+                self.end_headers()
+                self.wfile.write(body)
+            except (BrokenPipeError, ConnectionResetError):
+                self.close_connection = True
+                log.debug("loopback: the client hung up before its %d reply", status)
 
         def log_message(self, format: str, *args: Any) -> None:  # http.server's signature
             log.debug("loopback %s", format % args)
