@@ -102,8 +102,8 @@ bench: relabel  ## speed and memory targets, printed
 	$(BIN)/python benchmarks/bench_robust.py
 	$(BIN)/python benchmarks/bench_adapter.py
 	$(BIN)/python benchmarks/bench_intervals.py
-	$(BIN)/python benchmarks/bench_beam.py data/pools/gt-20x-seed0.jsonl data/pools/hind-offline-20x-seed0.jsonl
-	$(BIN)/python benchmarks/bench_report.py runs/eval/$(LLM)/seed0
+	$(BIN)/python benchmarks/bench_beam.py $(ARGS)
+	$(BIN)/python benchmarks/bench_report.py $(ARGS)
 	$(BIN)/python benchmarks/bench_eval.py --old eff3704
 
 lint: setup

@@ -3,7 +3,8 @@ latency per call, replaying the offline learner's recorded answers, with one cal
 search) and with the run's concurrency, after a warm-up run that pays the imports [target: concurrent <= 0.4x
 sequential wall time, the same record].
 
-    python benchmarks/bench_beam.py POOL.jsonl HIND.jsonl   (the outputs of `hplan pool` and `hplan relabel`)
+    python benchmarks/bench_beam.py [OVERRIDES...]   (the pool and hindsight pool those overrides name: the
+                                                      outputs of `hplan pool` and `hplan relabel` with them)
 """
 
 from __future__ import annotations
@@ -21,11 +22,13 @@ from hplan.planner.offline import VERSION
 from hplan.stages import pipeline
 
 
-def main(pool: str, hind: str) -> None:
+def main(overrides: list[str]) -> None:
+    made = compose(overrides)
     with tempfile.TemporaryDirectory(prefix="bench-beam-") as tmp:
         work = Path(tmp)
-        base = [f"runs_dir={work}/runs", f"pool.path={pool}", f"relabel.path={hind}", "eval.limit=1"]
-        pipeline.evaluate(compose([*base, f"llm.cache_path={work}/offline.sqlite"]), "valid_seen")
+        pools = [f"pool.path={Path(made.pool.path).resolve()}", f"relabel.path={Path(made.relabel.path).resolve()}"]
+        base = [f"runs_dir={work}/runs", *pools, "eval.limit=1"]
+        pipeline.evaluate(compose([*base, "llm=offline", f"llm.cache_path={work}/offline.sqlite"]), "valid_seen")
         answers = ResponseCache(work / "offline.sqlite").answers()
         walls, records = {}, {}
         with LoopbackServer(answers=answers, faults=Faults(latency_s=1.0)) as server:
@@ -53,4 +56,4 @@ def main(pool: str, hind: str) -> None:
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:3])
+    main(sys.argv[1:])

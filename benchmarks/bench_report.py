@@ -3,8 +3,9 @@
 - the report of the three ablation runs (hindsight, no_adapter, no_hindsight) on both valid splits
   [<= 30 s], and the size of its folder, in a temporary folder that is removed afterwards.
 
-Run: `make bench` (or `python benchmarks/bench_report.py EVAL_DIR`, EVAL_DIR holding the six run folders,
-e.g. runs/eval/offline/seed0 after `make table3`; without them it says so and measures nothing).
+Run: `make bench` (or `python benchmarks/bench_report.py [OVERRIDES...]`: the six run folders in the eval.dir
+those overrides name, e.g. runs/eval/offline/seed0 after `make table3`; without them it says so and measures
+nothing).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from hplan.config import compose
 from hplan.report import build, describe
 from hplan.tables import ABLATIONS, SPLITS, run_name
 
@@ -40,6 +42,4 @@ def main(eval_dir: Path) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: python benchmarks/bench_report.py EVAL_DIR")
-    main(Path(sys.argv[1]))
+    main(Path(compose(sys.argv[1:]).eval.dir))
