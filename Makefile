@@ -87,14 +87,11 @@ estimate: setup  ## the bill before `make $(TABLE) LLM=...`: calls, tokens, $ (L
 stats: setup  ## the expert's sub-goal lengths per task type (paper Table 4)
 	$(BIN)/hplan data stats --split valid_seen
 
-# pytest-xdist workers: one more than the cores, as the SLURM, server and beam tests spend half their time waiting
-WORKERS = $(shell echo $$(( $$(nproc) + 1 )))
-
 test: setup  ## the whole test suite (what CI runs), over every core
-	$(BIN)/python -m pytest -q -n $(WORKERS) --dist worksteal
+	$(BIN)/python -m pytest -q -n auto --dist worksteal
 
 quick: setup  ## the fast tests only
-	$(BIN)/python -m pytest -q -n $(WORKERS) --dist worksteal -m "not slow"
+	$(BIN)/python -m pytest -q -n auto --dist worksteal -m "not slow"
 
 bench: relabel  ## speed and memory targets, printed
 	$(BIN)/python benchmarks/bench_replay.py

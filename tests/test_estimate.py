@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import json
+import shutil
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import replace
@@ -152,14 +153,18 @@ def snapshot(*folders: Path) -> dict[str, tuple[int, int]]:
     return {str(p): (p.stat().st_mtime_ns, p.stat().st_size) for f in folders for p in f.rglob("*") if p.is_file()}
 
 
-def test_cli_prints_the_bill_and_leaves_the_users_files_alone(base, cache_dir):
+def test_cli_prints_the_bill_and_leaves_the_users_files_alone(base, cache_dir, tmp_path):
+    """The pools, response cache and encoder cache a user's run names are untouched (the encoder cache is a
+    copy of its own: other tests, in other workers, write to the shared one meanwhile)."""
     gc.collect()  # connections other tests left to the collector close now, not while this test looks
     work = Path(compose(base).pool.path).parent
-    before = snapshot(work, cache_dir / "encoders")
-    args = ["--split", "valid_unseen", "--limit", "2", *base, "llm=gpt-4-turbo", "planner=no_hindsight", "eval.limit=4"]
+    encoders = shutil.copytree(cache_dir / "encoders", tmp_path / "encoders")
+    before = snapshot(work, encoders)
+    args = ["--split", "valid_unseen", "--limit", "2", *base, f"encoder.cache_dir={encoders}", "llm=gpt-4-turbo",
+            "planner=no_hindsight", "eval.limit=4"]  # fmt: skip
     result = CliRunner().invoke(app, ["estimate", *args])
     assert result.exit_code == 0, result.output
-    assert snapshot(work, cache_dir / "encoders") == before
+    assert snapshot(work, encoders) == before
     assert "estimate for gpt-4-turbo" in result.output and "sampled (valid_unseen 2 of 4)" in result.output
     assert "litellm's price table, $10.00 / $30.00 per million" in result.output
     assert "a real model's trajectories differ" in result.output
