@@ -118,6 +118,8 @@ def test_a_client_that_hangs_up_before_its_reply_prints_nothing(capfd):
     import struct
 
     body = json.dumps({"model": "offline", "messages": [{"role": "user", "content": "hi"}]}).encode()
+    handlers = lambda: {t for t in threading.enumerate() if "process_request_thread" in t.name}  # noqa: E731
+    before = handlers()  # other tests' servers may have left handler threads behind
     with LoopbackServer(fallback="Act: Stop : NIL", faults=Faults(latency_s=0.5)) as srv:
         host, port = srv.base_url.removeprefix("http://").removesuffix("/v1").split(":")
         client = socket.create_connection((host, int(port)))
@@ -125,11 +127,10 @@ def test_a_client_that_hangs_up_before_its_reply_prints_nothing(capfd):
                        b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
         client.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         client.close()  # a reset, while the server waits out its latency
-        handlers = lambda: [t for t in threading.enumerate() if "process_request_thread" in t.name]  # noqa: E731
         deadline = time.monotonic() + 60  # a safety net: the event waited on is the handler's end
-        while (srv.counts["ok"] == 0 or handlers()) and time.monotonic() < deadline:
+        while (srv.counts["ok"] == 0 or handlers() - before) and time.monotonic() < deadline:
             time.sleep(0.01)
-        assert srv.counts["ok"] == 1 and not handlers()
+        assert srv.counts["ok"] == 1 and not handlers() - before
     err = capfd.readouterr().err
     assert "Traceback" not in err and "Broken pipe" not in err and "reset" not in err.lower(), err
 
