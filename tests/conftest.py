@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import signal
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 
 from hplan.alfred.dataset import Episode, load_episodes
 from hplan.config import PROJECT_ROOT, compose
+from hplan.llm.server import LoopbackServer
 
 DATA_ROOT = Path(os.environ.get("HPLAN_ALFRED_ROOT", PROJECT_ROOT.parent / "shared" / "alfred"))
 # pytest-xdist's workers start with COLUMNS=80 and LINES=24 (execnet sets them); without them, as in one
@@ -191,3 +193,28 @@ def hears_ctrl_c() -> None:
     """A child's SIGINT restored to Python's default (a KeyboardInterrupt), for tests that send it: a shell
     starts background jobs with SIGINT ignored, and a child would inherit that."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+class GatedServer(LoopbackServer):
+    """A loopback server that answers `open_for` requests (all, by default, until `hold`), then holds every later
+    one until `gate` is set: a test stops a run part way by an event it controls, whatever the machine's speed."""
+
+    def __init__(self, open_for: int | None = None, **kwargs):
+        super().__init__(**kwargs)
+        self.open_for = open_for
+        self.gate = threading.Event()
+        self._count = 0
+        self._count_lock = threading.Lock()
+
+    def hold(self) -> None:
+        """Hold every request from now on (until `gate` is set)."""
+        with self._count_lock:
+            self.open_for = self._count
+
+    def respond(self, body: bytes) -> tuple[int, dict[str, str], bytes]:
+        with self._count_lock:
+            self._count += 1
+            held = self.open_for is not None and self._count > self.open_for
+        if held:
+            self.gate.wait()
+        return super().respond(body)

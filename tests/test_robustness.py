@@ -9,12 +9,11 @@ import random
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
-from conftest import hears_ctrl_c
+from conftest import GatedServer, hears_ctrl_c
 from typer.testing import CliRunner
 
 from hplan.cli import app
@@ -255,25 +254,6 @@ def test_read_only_runs_dir(cli_pipeline, tmp_path):
     assert not target.exists()
 
 
-class Gated(LoopbackServer):
-    """A loopback server that answers `open_for` requests, then holds every later one until `gate` is set."""
-
-    def __init__(self, open_for: int, **kwargs):
-        super().__init__(**kwargs)
-        self.open_for = open_for
-        self.gate = threading.Event()
-        self._count = 0
-        self._count_lock = threading.Lock()
-
-    def respond(self, body: bytes) -> tuple[int, dict[str, str], bytes]:
-        with self._count_lock:
-            self._count += 1
-            held = self._count > self.open_for
-        if held:
-            self.gate.wait()
-        return super().respond(body)
-
-
 @pytest.mark.slow
 def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
     """The answers come over HTTP from a server that holds every request after the 20th until the test lets
@@ -283,7 +263,7 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
 
     runs = tmp_path / "interrupted"
     log = runs / "eval" / "llm_planner-valid_unseen-first40" / "episodes.jsonl"
-    with Gated(open_for=20, fallback="Act: Stop : NIL") as server:
+    with GatedServer(open_for=20, fallback="Act: Stop : NIL") as server:
         cmd = [sys.executable, "-m", "hplan", "eval", "--limit", "40", *common, "planner=llm_planner",
                "llm=openai_compatible", f"llm.model=openai/offline-v{VERSION}", f"llm.api_base={server.base_url}",
                f"llm.cache_path={tmp_path / 'c.sqlite'}", f"runs_dir={runs}", f"eval.dir={runs}/eval",

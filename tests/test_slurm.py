@@ -16,21 +16,21 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from conftest import hears_ctrl_c
+from conftest import GatedServer, hears_ctrl_c
 
 from hplan.config import compose
 from hplan.llm.cache import ResponseCache
-from hplan.llm.server import Faults, LoopbackServer
+from hplan.llm.server import Faults
 from hplan.planner.offline import VERSION
 from hplan.stages.pipeline import eval_dir
 
 pytestmark = [pytest.mark.slow, pytest.mark.slurm]
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-# 10 episodes a shard: the kill follows the first record, and lands in a job with ~9 episodes to go (a cancelled
-# job runs on for a few seconds until SIGKILL)
+# 10 episodes a shard: once shard 0 has its first record the server holds every request, so the job is
+# cancelled with ~9 episodes to go (a cancelled job runs on for a few seconds until SIGKILL)
 SPLIT, LIMIT, SHARDS = "valid_unseen", 20, 2
-LATENCY_S = 0.1  # per LLM call: an episode of ~60 calls takes seconds, a job of 10 far longer than a kill
+LATENCY_S = 0.02  # per LLM call: an episode of ~60 calls takes over a second, whatever the machine's speed
 EVENT_S = 900  # the bound on any one wait below: a failure past it, never a pause
 
 
@@ -71,12 +71,12 @@ def _hplan(env: dict[str, str], cwd: Path, *args: str) -> subprocess.CompletedPr
     )
 
 
-def _wait(what: str, done: Callable[[], bool]) -> None:
+def _wait(what: str, done: Callable[[], bool], poll_s: float = 0.2) -> None:
     """Poll for an event; fail, naming it, if it has not happened within EVENT_S."""
     deadline = time.monotonic() + EVENT_S
     while not done():
         assert time.monotonic() < deadline, f"no {what} within {EVENT_S}s"
-        time.sleep(0.2)
+        time.sleep(poll_s)
 
 
 def _finished(log: Path) -> int:
@@ -98,23 +98,24 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
             f"pool.path={tmp_path / 'gt.jsonl'}", "planner=no_hindsight"]  # fmt: skip
     made = _hplan(cluster, tmp_path, "pool", *data)
     assert made.returncode == 0, made.stderr
-    # the offline answers, recorded once, then served over HTTP with latency: an episode then takes seconds,
-    # so that the kill below lands part way whatever the machine's speed (an event the test controls, not a
-    # guess of how long the offline learner takes)
+    # the offline answers, recorded once, then served over HTTP by a server the test can hold: the kill below
+    # lands part way whatever the machine's speed (an event the test controls, not a guess of how long the
+    # offline learner takes)
     record = [*data, f"runs_dir={tmp_path / 'record'}", f"llm.cache_path={tmp_path / 'record.sqlite'}"]
     recorded = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *record)
     assert recorded.returncode == 0, recorded.stderr
     answers = ResponseCache(tmp_path / "record.sqlite")
-    server = LoopbackServer(answers=answers.answers(), faults=Faults(latency_s=LATENCY_S)).start()
+    server = GatedServer(answers=answers.answers(), faults=Faults(latency_s=LATENCY_S)).start()
     answers.close()
     http = ["llm=openai_compatible", f"llm.api_base={server.base_url}", f"llm.model=openai/offline-v{VERSION}"]
     try:
-        _sweep_and_compare(cluster, tmp_path, [*data, *http])
+        _sweep_and_compare(cluster, tmp_path, [*data, *http], server)
     finally:
+        server.gate.set()
         server.stop()
 
 
-def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str]) -> None:
+def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str], server: GatedServer) -> None:
     one = [*data, f"runs_dir={tmp_path / 'one'}", f"llm.cache_path={tmp_path / 'one.sqlite'}"]
     started = time.monotonic()
     alone = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
@@ -138,10 +139,12 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str])
             preexec_fn=hears_ctrl_c,
         )
         try:
-            _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1)
+            _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1, poll_s=0.01)
+            server.hold()  # both jobs wait on their next answer: shard 0 stops part way
             job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
             subprocess.run(["scancel", job], env=cluster, check=True)
             _wait(f"end of the cancelled job {job}", lambda: job not in _jobs(cluster))
+            server.gate.set()  # shard 1 goes on to its end
             _wait("end of shard 1's job", lambda: not _jobs(cluster))
             # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits on
             # it until stopped, as a user stops it with Ctrl-C
