@@ -7,8 +7,10 @@ import json
 import os
 import shutil
 import signal
+import sqlite3
 import threading
 from collections.abc import Callable
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -133,8 +135,10 @@ def pipeline_root(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.T
 
 
 def _own_cache(overrides: list[str], cache: Path) -> list[str]:
-    """The overrides with a copy of the pipeline's response cache (its collect and relabel answers) at `cache`."""
-    shutil.copy(compose(overrides).llm.cache_path, cache)
+    """The overrides with a copy of the pipeline's response cache (its collect and relabel answers) at `cache`:
+    SQLite's backup, a whole copy even while the builder's connection still holds answers in its write-ahead log."""
+    with closing(sqlite3.connect(compose(overrides).llm.cache_path)) as src, closing(sqlite3.connect(cache)) as dst:
+        src.backup(dst)
     return [*overrides, f"llm.cache_path={cache}"]
 
 
