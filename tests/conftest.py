@@ -121,7 +121,7 @@ def _pipeline(alfred_root: Path, cache_dir: Path, root: Path) -> list[str]:
 @pytest.fixture(scope="session")
 def pipeline_root(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The pool, collection and hindsight pool, made once for the whole test run with `hplan pool`, `collect`
-    and `relabel` as a user types them. Read-only: the fixtures below give each user its own response cache."""
+    and `relabel` as a user types them. Read-only: the fixtures below give each session a copy of its own."""
     from typer.testing import CliRunner
 
     from hplan.cli import app
@@ -134,21 +134,23 @@ def pipeline_root(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.T
     return built_once(tmp_path_factory, "pipeline", build)
 
 
-def _own_cache(overrides: list[str], cache: Path) -> list[str]:
-    """The overrides with a copy of the pipeline's response cache (its collect and relabel answers) at `cache`:
-    SQLite's backup, a whole copy even while the builder's connection still holds answers in its write-ahead log."""
-    with closing(sqlite3.connect(compose(overrides).llm.cache_path)) as src, closing(sqlite3.connect(cache)) as dst:
+def _own_copy(alfred_root: Path, cache_dir: Path, root: Path, dest: Path) -> list[str]:
+    """Overrides naming a copy, at `dest`, of the pipeline's pool, collection and hindsight pool: each worker's
+    own, since a stage run on them (a refused config, an estimate completing the pool) takes their writer's lock,
+    and another worker's run would then be refused. The response cache is copied with SQLite's backup, whole even
+    while the builder's connection still holds answers in its write-ahead log."""
+    shutil.copytree(root, dest, ignore=shutil.ignore_patterns("llm.sqlite*", ".*"))
+    with closing(sqlite3.connect(root / "llm.sqlite")) as src, closing(sqlite3.connect(dest / "llm.sqlite")) as dst:
         src.backup(dst)
-    return [*overrides, f"llm.cache_path={cache}"]
+    return _pipeline(alfred_root, cache_dir, dest)
 
 
 @pytest.fixture(scope="session")
 def base(alfred_root, cache_dir, pipeline_root, tmp_path_factory) -> list[str]:
-    """Overrides for a small, isolated pipeline: the shared pool, collection and hindsight pool, with this
-    session's own runs folder and response cache."""
+    """Overrides for a small, isolated pipeline: this session's own copy of the pool, collection and hindsight
+    pool, with its own runs folder and response cache."""
     work = tmp_path_factory.mktemp("base")
-    return _own_cache([*_pipeline(alfred_root, cache_dir, pipeline_root), f"runs_dir={work / 'runs'}"],
-                      work / "llm.sqlite")  # fmt: skip
+    return [*_own_copy(alfred_root, cache_dir, pipeline_root, work / "pipeline"), f"runs_dir={work / 'runs'}"]
 
 
 @pytest.fixture
@@ -174,10 +176,9 @@ def records(path: Path) -> list[dict]:
 
 @pytest.fixture(scope="session")
 def cli_pipeline(alfred_root: Path, cache_dir: Path, pipeline_root: Path, tmp_path_factory) -> list[str]:
-    """Overrides for the shared pool, collection and hindsight pool with a response cache of their own, for
-    the modules that run the CLI (each names its own runs folder)."""
-    own = tmp_path_factory.mktemp("cli-pipeline") / "llm.sqlite"
-    return _own_cache(_pipeline(alfred_root, cache_dir, pipeline_root), own)
+    """Overrides for a copy of the pool, collection and hindsight pool of this session's own, for the modules
+    that run the CLI (each names its own runs folder)."""
+    return _own_copy(alfred_root, cache_dir, pipeline_root, tmp_path_factory.mktemp("cli-pipeline") / "pipeline")
 
 
 def episode_record(goal: tuple[int, int] | None = (0, 1), **fields):
