@@ -211,6 +211,12 @@ class GatedServer(LoopbackServer):
         self._count = 0
         self._count_lock = threading.Lock()
 
+    @property
+    def asked(self) -> int:
+        """The requests read so far (held ones included)."""
+        with self._count_lock:
+            return self._count
+
     def hold(self) -> None:
         """Hold every request from now on (until `gate` is set)."""
         with self._count_lock:

@@ -16,7 +16,7 @@ import urllib.request
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
-from conftest import hears_ctrl_c
+from conftest import GatedServer, hears_ctrl_c
 
 from hplan.errors import UsageError
 from hplan.llm.backends import (
@@ -113,21 +113,25 @@ def test_faulty_server_loses_and_duplicates_nothing(tmp_path):
 
 def test_a_client_that_hangs_up_before_its_reply_prints_nothing(capfd):
     """A client gone before the server replies (its timeout ran out while a reply stalled): the server drops
-    the connection without a traceback."""
+    the connection without a traceback. The server holds the request until the client has reset its
+    connection, so the reply always meets a closed socket."""
     import socket
     import struct
 
     body = json.dumps({"model": "offline", "messages": [{"role": "user", "content": "hi"}]}).encode()
     handlers = lambda: {t for t in threading.enumerate() if "process_request_thread" in t.name}  # noqa: E731
     before = handlers()  # other tests' servers may have left handler threads behind
-    with LoopbackServer(fallback="Act: Stop : NIL", faults=Faults(latency_s=0.5)) as srv:
+    with GatedServer(open_for=0, fallback="Act: Stop : NIL") as srv:
         host, port = srv.base_url.removeprefix("http://").removesuffix("/v1").split(":")
         client = socket.create_connection((host, int(port)))
         client.sendall(b"POST /v1/chat/completions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
                        b"Content-Length: %d\r\n\r\n%s" % (len(body), body))  # fmt: skip
+        deadline = time.monotonic() + 60  # a safety net: the events waited on are the server's
+        while srv.asked == 0 and time.monotonic() < deadline:  # read whole, before the reset can drop it
+            time.sleep(0.01)
         client.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-        client.close()  # a reset, while the server waits out its latency
-        deadline = time.monotonic() + 60  # a safety net: the event waited on is the handler's end
+        client.close()  # a reset, while the server holds the request
+        srv.gate.set()
         while (srv.counts["ok"] == 0 or handlers() - before) and time.monotonic() < deadline:
             time.sleep(0.01)
         assert srv.counts["ok"] == 1 and not handlers() - before

@@ -99,12 +99,10 @@ class CacheLost(HplanError):
     """The cache file was deleted or replaced under a running process: what it writes would be lost."""
 
 
-@lru_cache(maxsize=256)  # a request is looked up, then recorded: its key is computed once
-@lru_cache(maxsize=1024)
+@lru_cache(maxsize=256)  # a request is looked up, then recorded, then replied: its key is computed once
 def request_key(request: Request) -> str:
     """The sha256 of the request's canonical JSON. `openai/x` and `x` are one request on the wire (litellm
-    sends both as `x`), so the prefix is dropped; the api_base is not part of a request. Memoised: the cache's
-    look-up, its record and the caller's reply each need the key of the same request."""
+    sends both as `x`), so the prefix is dropped; the api_base is not part of a request."""
     payload = {
         "model": request.model.removeprefix("openai/"),
         "messages": [[role, content] for role, content in request.messages],
