@@ -5,6 +5,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import select
 import shutil
 import signal
 import sqlite3
@@ -155,8 +156,12 @@ def base(alfred_root, cache_dir, pipeline_root, tmp_path_factory) -> list[str]:
 
 @pytest.fixture
 def prompts(monkeypatch) -> list:
-    """Every prompt the planner sends while the test runs."""
+    """Every prompt the planner sends while the test runs: its stages keep their work in this process (one
+    core, unless a test names eval.processes), where the spy sees it."""
     from hplan.llm.client import LLM
+    from hplan.stages import workers
+
+    monkeypatch.setattr(workers, "cores", lambda: 1)
 
     seen: list = []
     original = LLM.ask
@@ -229,3 +234,21 @@ class GatedServer(LoopbackServer):
         if held:
             self.gate.wait()
         return super().respond(body)
+
+
+def worker_pids(pid: int) -> list[int]:
+    """The child processes of `pid` (a run's workers)."""
+    return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def ended(pid: int) -> bool:
+    """Whether process `pid` has ended, awaited (a pidfd turns readable at its exit, reaped or not); False if it
+    still runs a minute on."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return True
+    try:
+        return bool(select.select([fd], [], [], 60)[0])
+    finally:
+        os.close(fd)

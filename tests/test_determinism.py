@@ -1,12 +1,14 @@
 """An offline eval's results depend on nothing but its command (issue 9 item 2, issue 11 §2): from fresh
-caches, runs with 1, 2 or 4 threads write the same episodes.jsonl and metrics.json, byte for byte; and with
+caches, runs with 1, 2 or 4 threads, in one process or over 2 or 3 worker processes, write the same
+episodes.jsonl and metrics.json, byte for byte; and with
 fresh response caches (the encoder's vectors, already shown not to depend on threads, copied from the first
 run), so do a run after a shorter one (--limit 3, its own folder, whose episodes are the longer run's first)
-and a run killed with SIGKILL after k records and rerun.
+and a run killed with SIGKILL after k records (its workers die with it) and rerun.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -16,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import ended, worker_pids
 
 SPLIT, LIMIT = "valid_seen", 12
 RESULTS = ("episodes.jsonl", "metrics.json")
@@ -31,12 +34,14 @@ def data(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
     return data
 
 
-def hplan_eval(data: list[str], work: Path, limit: int, threads: int = 2) -> subprocess.Popen:
-    """The eval in its own process, with its own LLM and encoder caches under `work` (fresh on first use).
-    The commit stamp is pinned: others may commit while the test runs, and it is provenance, not a result."""
+def hplan_eval(data: list[str], work: Path, limit: int, threads: int = 2, processes: int = 2) -> subprocess.Popen:
+    """The eval in its own process (its episodes over `processes` worker processes), with its own LLM and
+    encoder caches under `work` (fresh on first use). The commit stamp is pinned: others may commit while the
+    test runs, and it is provenance, not a result."""
     command = [
         *(sys.executable, "-m", "hplan", "eval", "--split", SPLIT, "--limit", str(limit), *data),
-        *("planner=no_hindsight", "eval.concurrency=2", f"runs_dir={work}", f"eval.dir={work}/eval"),
+        *("planner=no_hindsight", "eval.concurrency=2", f"eval.processes={processes}"),
+        *(f"runs_dir={work}", f"eval.dir={work}/eval"),
         *(f"llm.cache_path={work}/llm.sqlite", f"encoder.cache_dir={work}/encoders"),
     ]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "GIT_DIR": os.devnull}
@@ -60,14 +65,24 @@ def results(work: Path, limit: int = LIMIT) -> dict[str, bytes]:
     return {name: (folder / name).read_bytes() for name in RESULTS}
 
 
+def calls(work: Path) -> int:
+    """The calls the run's manifest counts (answered or found in the cache), checked against its metrics'."""
+    (folder,) = (work / "eval").glob(f"*-first{LIMIT}")
+    cache = json.loads((folder / "manifest.json").read_text())["cache"]
+    total = json.loads((folder / "metrics.json").read_text())["llm_calls"]["total"]
+    assert cache["hits"] + cache["misses"] == total
+    return total
+
+
 @pytest.mark.slow
-def test_results_do_not_depend_on_resumes_kills_or_threads(data, tmp_path):
-    finish(hplan_eval(data, tmp_path / "whole", LIMIT))
+def test_results_do_not_depend_on_resumes_kills_threads_or_processes(data, tmp_path):
+    finish(hplan_eval(data, tmp_path / "whole", LIMIT, processes=1))
     whole = results(tmp_path / "whole")
 
-    for threads in (1, 4):
-        finish(hplan_eval(data, tmp_path / f"threads-{threads}", LIMIT, threads))
-        assert results(tmp_path / f"threads-{threads}") == whole, f"{threads} threads vs 2"
+    for threads, processes in ((1, 2), (4, 3)):
+        finish(hplan_eval(data, tmp_path / f"threads-{threads}", LIMIT, threads, processes))
+        assert results(tmp_path / f"threads-{threads}") == whole, f"{threads} threads, {processes} processes vs 2, 1"
+        assert calls(tmp_path / f"threads-{threads}") == calls(tmp_path / "whole"), "the workers' calls are counted"
 
     for work in ("longer", "killed"):
         shutil.copytree(tmp_path / "whole" / "encoders", tmp_path / work / "encoders")
@@ -83,8 +98,10 @@ def test_results_do_not_depend_on_resumes_kills_or_threads(data, tmp_path):
         while records(killed) < k:
             assert proc.poll() is None, f"the eval ended before its record {k}: {proc.communicate()[1]}"
             time.sleep(0.02)
+        left = worker_pids(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         assert records(killed) < LIMIT
+        assert left and all(ended(pid) for pid in left), "a worker outlived the killed run"
     finish(hplan_eval(data, killed, LIMIT))
     assert results(killed) == whole, "killed after 1 and 5 records, rerun"

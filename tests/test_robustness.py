@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import GatedServer, hears_ctrl_c
+from conftest import GatedServer, ended, hears_ctrl_c, worker_pids
 from typer.testing import CliRunner
 
 from hplan.cli import app
@@ -288,3 +288,31 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
     assert len(ids) == len(set(ids)) == 40
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_worker_processes_too(cli_pipeline, tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group: the run stops handing out episodes, its workers
+    finish theirs and exit, and only whole records are left, for the same command to resume."""
+    runs = tmp_path / "runs"
+    log = run_dir(runs, 60) / "episodes.jsonl"
+    cmd = [sys.executable, "-m", "hplan", "eval", "--limit", "60", *cli_pipeline, "eval.processes=2",
+           "eval.concurrency=2", f"llm.cache_path={tmp_path / 'c.sqlite'}", f"runs_dir={runs}",
+           f"eval.dir={runs}/eval/offline"]  # fmt: skip
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=hears_ctrl_c, start_new_session=True
+    )
+    while proc.poll() is None and (not log.exists() or len(log.read_text().splitlines()) <= 3):
+        time.sleep(0.02)
+    workers = worker_pids(proc.pid)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Ctrl-C" in err and "resume with: hplan eval" in err and "Traceback" not in err, err
+    assert len(workers) == 2 and all(ended(pid) for pid in workers)
+    lines = log.read_text().splitlines()
+    assert all(json.loads(x) for x in lines) and 3 <= len(lines) - 1 < 60  # whole records only
+    resumed = subprocess.run(cmd, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
+    assert len(ids) == len(set(ids)) == 60

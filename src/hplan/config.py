@@ -111,6 +111,8 @@ class EvalConfig:
     limit: int | None = None
     dir: str = "runs/eval/offline"
     concurrency: int = 8  # episodes planned at once (LLM calls overlap; the offline backend gains nothing)
+    # worker processes for free answers (the offline backend, the oracle): null, as many as this process has cores
+    processes: int | None = None
     shard: int = 0  # this run's share of the episodes: every num_shards-th, from shard
     num_shards: int = 1
 
@@ -272,6 +274,7 @@ RANGES: dict[str, Range] = {
     "collect.limit": AT_LEAST_ONE,
     "eval.limit": AT_LEAST_ONE,
     "eval.concurrency": AT_LEAST_ONE,
+    "eval.processes": AT_LEAST_ONE,
     "eval.shard": NON_NEGATIVE,
     "eval.num_shards": AT_LEAST_ONE,
 }

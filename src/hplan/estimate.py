@@ -248,9 +248,11 @@ def _jobs(target: DictConfig, args: Sequence[str], split: str | None, table: str
 
 
 def _private(tmp: Path) -> list[str]:
-    """Overrides that put everything an offline run writes under `tmp`."""
+    """Overrides that put everything an offline run writes under `tmp`, and keep it in this process, where its
+    requests are recorded (`RECORDING`)."""
     return [
         "llm=offline",
+        "eval.processes=1",
         f"llm.cache_path={tmp / 'llm.sqlite'}",
         f"runs_dir={tmp / 'runs'}",
         f"pool.path={tmp / 'gt.jsonl'}",

@@ -42,6 +42,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from hplan.artifacts import write_atomic
+from hplan.connections import ProcessConnection
 from hplan.errors import UsageError
 
 PACKAGED_MODEL = "all-MiniLM-L6-v2"
@@ -182,13 +183,21 @@ class VectorStore:
         self._lock = threading.Lock()
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
-            self._db.execute("PRAGMA busy_timeout = 60000")
-            self._db.execute("PRAGMA journal_mode = WAL")
-            self._db.execute("PRAGMA synchronous = NORMAL")
-            self._db.execute("CREATE TABLE IF NOT EXISTS vectors (text TEXT PRIMARY KEY, vector BLOB NOT NULL)")
+            self._conn = ProcessConnection(self._connect)
         except (OSError, sqlite3.DatabaseError) as error:
             raise self._unusable(error) from None
+
+    def _connect(self) -> sqlite3.Connection:
+        db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        db.execute("PRAGMA busy_timeout = 60000")
+        db.execute("PRAGMA journal_mode = WAL")
+        db.execute("PRAGMA synchronous = NORMAL")
+        db.execute("CREATE TABLE IF NOT EXISTS vectors (text TEXT PRIMARY KEY, vector BLOB NOT NULL)")
+        return db
+
+    @property
+    def _db(self) -> sqlite3.Connection:
+        return self._conn.db  # this process's own (a forked worker opens one)
 
     @classmethod
     def of(cls, model: str, cache_dir: Path) -> VectorStore:

@@ -20,7 +20,7 @@ import socket
 import warnings
 from collections.abc import Callable, Sequence
 from contextvars import ContextVar
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, ClassVar
 from urllib.parse import urlparse
 
@@ -108,6 +108,11 @@ class UsageTotals:
     saved_cost_usd: float = 0.0
     failures: int = 0
     retries: int = 0
+
+    def add(self, other: UsageTotals) -> None:
+        """Count `other`'s use here too (a worker process's, returned with its records)."""
+        for f in fields(self):
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
 
 
 def redact(text: str) -> str:

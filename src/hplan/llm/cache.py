@@ -26,6 +26,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from hplan.connections import ProcessConnection
 from hplan.errors import HplanError, UsageError
 from hplan.llm.backends import Claim, Completion, Request
 
@@ -124,14 +125,23 @@ class ResponseCache:
         self.path = Path(path)
         self.cache_sampled = cache_sampled
         self._lock = threading.Lock()
-        self._me = (socket.gethostname(), os.getpid())
+        self._host = socket.gethostname()
         self._later: dict[str, tuple[tuple, tuple]] = {}  # free answers not yet written: (messages, row)
         try:
-            self._db = self._connect_readonly() if readonly else self._connect()
+            self._conn = ProcessConnection(self._connect_readonly if readonly else self._connect)
         except sqlite3.DatabaseError as error:
             raise self._unreadable(error) from None
         self._identity = _identity(self.path)
         self._ids: dict[tuple[str, str], int] = {}  # the ids of the paragraphs and lines committed, by their text
+
+    @property
+    def _db(self) -> sqlite3.Connection:
+        return self._conn.db  # this process's own (a forked worker opens one)
+
+    @property
+    def _me(self) -> tuple[str, int]:
+        """Who holds the claims this object takes: this host and process."""
+        return self._host, os.getpid()
 
     def _connect(self) -> sqlite3.Connection:
         """The cache opened to read and write (created when missing), or a clear error for a path that cannot

@@ -14,11 +14,13 @@ from __future__ import annotations
 import asyncio
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import replace
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -41,7 +43,7 @@ from hplan.config import build, check_at_most
 from hplan.env import Environment
 from hplan.errors import Interrupted, RunFailed, UsageError
 from hplan.evidence import evidence
-from hplan.llm.backends import BudgetExceeded, LLMCallFailed
+from hplan.llm.backends import Backend, BudgetExceeded, LLMCallFailed, UsageTotals
 from hplan.llm.client import LLM
 from hplan.models import Models, backend_class
 from hplan.planner import hindsight
@@ -49,6 +51,7 @@ from hplan.planner.base import Context, Planner, run_episode
 from hplan.planner.examples import Library, build_library
 from hplan.pool import choose, sample_record
 from hplan.records import (
+    ActorSample,
     CriticSample,
     EpisodeRecord,
     Header,
@@ -60,7 +63,10 @@ from hplan.records import (
     parse,
 )
 from hplan.results import latest
+from hplan.stages import workers
 
+T = TypeVar("T")
+R = TypeVar("R")
 # A stage's progress callback, called with each finished record as written (its JSON form: the CLI's progress bar
 # reads replay's plain records the same way).
 Tick = Callable[[dict[str, Any]], None]
@@ -166,49 +172,86 @@ def run_all(
     cfg: DictConfig, todo: list[Episode], log: JsonlLog, planner: Planner, ctx: Context, tick: Tick
 ) -> list[EpisodeRecord]:
     """Run `todo` (up to eval.concurrency at once) and append each record whole, in episode order; the
-    records appended.
+    records appended. With free answers (the offline learner's, or no LLM) the chunks of eval.concurrency
+    episodes go over eval.processes worker processes (`hplan.stages.workers`): the records are the same.
 
     An episode whose LLM calls exhaust their retries is recorded as errored (not as a task failure). The
     budget guard and Ctrl-C stop the run cleanly: the episodes in flight are dropped whole, to be rerun
     when the same command resumes."""
     env = environment(cfg)
+    backend = ctx.llm.backend if ctx.llm is not None else None
     if todo and ctx.llm is not None and ctx.library is not None:
         tasks = [e.task_desc for e in todo]
         ctx.library.prepare(tasks)
         ctx.llm.backend.prepare([*tasks, *ctx.library.texts()])
 
+    async def run(chunk: list[Episode]) -> list[EpisodeRecord | BaseException]:
+        """The chunk's episodes at once, an errored record for each whose LLM calls failed."""
+        results = await asyncio.gather(*(run_episode(planner, e, env, ctx) for e in chunk), return_exceptions=True)
+        return [
+            EpisodeRecord(**e.ids(), errored=True, error=str(r)) if isinstance(r, LLMCallFailed) else r
+            for e, r in zip(chunk, results, strict=True)
+        ]
+
+    size = cfg.eval.concurrency
+    chunks = [todo[start : start + size] for start in range(0, len(todo), size)]
     appended: list[EpisodeRecord] = []
-
-    async def main() -> None:
-        size = cfg.eval.concurrency
-        for start in range(0, len(todo), size):
-            chunk = todo[start : start + size]
-            results = await asyncio.gather(*(run_episode(planner, e, env, ctx) for e in chunk), return_exceptions=True)
-            stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
-            if ctx.llm is not None:
-                ctx.llm.backend.flush()  # the answers a record used are on disk before it is
-            kept = []
-            for episode, result in zip(chunk, results, strict=True):
-                if isinstance(result, LLMCallFailed):
-                    result = EpisodeRecord(**episode.ids(), errored=True, error=str(result))
-                elif isinstance(result, BaseException):
-                    if isinstance(result, BudgetExceeded):
-                        continue
-                    raise result
-                kept.append(result)
-            if stop is not None:
-                raise BudgetExceeded(f"{stop} ({len(log.done)} episodes done, the rest left for a resumed run)")
-            written = [r.to_dict() for r in kept]
-            log.append(*written)  # one write and one fsync for the chunk, each record whole
-            appended.extend(kept)
-            for record in written:
-                tick(record)
-
     try:
-        asyncio.run(main())
+        with over_workers(cfg, backend, run, chunks) as done:
+            for results in done:
+                stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
+                kept = []
+                for result in results:
+                    if isinstance(result, BaseException):
+                        if isinstance(result, BudgetExceeded):
+                            continue
+                        raise result
+                    kept.append(result)
+                if stop is not None:
+                    raise BudgetExceeded(f"{stop} ({len(log.done)} episodes done, the rest left for a resumed run)")
+                written = [r.to_dict() for r in kept]
+                log.append(*written)  # one write and one fsync for the chunk, each record whole
+                appended.extend(kept)
+                for record in written:
+                    tick(record)
     except KeyboardInterrupt:
         raise Interrupted(f"stopped by Ctrl-C with {len(log.done)} episodes done in {log.path}") from None
     return appended
+
+
+def processes(cfg: DictConfig, backend: Backend | None) -> int:
+    """How many processes a stage's work goes over: eval.processes (null: one per core) where its answers are
+    free, else one (a paid backend's budget and claims are one process's to keep)."""
+    return (cfg.eval.processes or workers.cores()) if backend is None or backend.free else 1
+
+
+@contextmanager
+def over_workers(
+    cfg: DictConfig, backend: Backend | None, job: Callable[[T], Awaitable[R]], items: Sequence[T]
+) -> Iterator[Iterator[R]]:
+    """`job` of each of `items`, in order, over `processes` (`hplan.stages.workers`): each one's answers on
+    disk before it is handed back, and what `backend` used for it in a worker counted in this run's totals."""
+
+    def tallied(done: Iterator[tuple[R, UsageTotals | None]]) -> Iterator[R]:
+        for result, spent in done:
+            if backend is not None and spent is not None:
+                backend.totals.add(spent)
+            yield result
+
+    with workers.ordered(partial(_counted, backend, job), items, processes(cfg, backend)) as done:
+        yield tallied(done)
+
+
+def _counted(backend: Backend | None, job: Callable[[T], Awaitable[R]], item: T) -> tuple[R, UsageTotals | None]:
+    """`job(item)` run to its end, its answers on disk; and, in a worker, what `backend` used for it there (the
+    run's own totals, which its budget reads, count what it does itself)."""
+    if backend is None:
+        return asyncio.run(job(item)), None
+    if workers.in_worker():
+        backend.totals = UsageTotals()
+    result = asyncio.run(job(item))
+    backend.flush()  # the answers a record used are on disk before it is
+    return result, backend.totals if workers.in_worker() else None
 
 
 # --- collect -----------------------------------------------------------------------------------------
@@ -255,13 +298,14 @@ def relabel(cfg: DictConfig, tick: Tick = lambda r: None) -> Path:
         todo = [r for r in rollouts if r.episode_id + "#hindsight" not in log.done and not r.errored]
         if todo:
             ready(models.llm)
-        for r in todo:
-            episode = train[r.episode_id]
-            job = hindsight.relabel(models.llm, models.mapper, by_task[r.episode_id], r, episode, env)
-            samples = asyncio.run(job)
-            models.llm.backend.flush()  # the answers the samples used are on disk before they are
-            log.append(*(sample.to_dict() for sample in samples))  # its two records whole or neither
-            tick(r.to_dict())
+
+        def job(r: EpisodeRecord) -> Awaitable[tuple[ActorSample, CriticSample]]:
+            return hindsight.relabel(models.llm, models.mapper, by_task[r.episode_id], r, train[r.episode_id], env)
+
+        with over_workers(cfg, models.llm.backend, job, todo) as done:
+            for r, samples in zip(todo, done, strict=True):
+                log.append(*(sample.to_dict() for sample in samples))  # its two records whole or neither
+                tick(r.to_dict())
     return out
 
 

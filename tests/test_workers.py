@@ -1,0 +1,101 @@
+"""A stage's work over forked worker processes (`hplan.stages.workers`): results in order, failures that
+reach the run, and caches whose SQLite connections do not cross the fork."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+
+import pytest
+
+from hplan.connections import ProcessConnection
+from hplan.errors import RunFailed
+from hplan.llm.backends import Completion, Request
+from hplan.llm.cache import ResponseCache
+from hplan.stages.workers import ordered
+
+
+def _square(x: int) -> tuple[int, int]:
+    return x * x, os.getpid()
+
+
+def test_results_come_back_in_order_from_the_workers():
+    with ordered(_square, list(range(40)), processes=3) as done:
+        results = list(done)
+    assert [r for r, _ in results] == [x * x for x in range(40)]
+    assert os.getpid() not in {pid for _, pid in results}, "the items ran in worker processes"
+
+
+def test_one_process_or_one_item_runs_here():
+    for items, processes in (([1, 2, 3], 1), ([5], 4)):
+        with ordered(_square, items, processes) as done:
+            assert {pid for _, pid in done} == {os.getpid()}
+
+
+def _fails_at_3(x: int) -> int:
+    if x == 3:
+        raise ValueError(f"item {x} is bad")
+    return x
+
+
+def _dies_at_3(x: int) -> int:
+    if x == 3:
+        os._exit(1)  # as a worker killed by the OOM killer would vanish
+    return x
+
+
+def test_an_error_in_a_worker_reaches_the_run():
+    with pytest.raises(ValueError, match="item 3 is bad"), ordered(_fails_at_3, list(range(8)), 2) as done:
+        list(done)
+
+
+def test_a_worker_that_dies_fails_the_run_with_a_way_to_resume():
+    with pytest.raises(RunFailed, match="worker process died.*run the same command again"):
+        with ordered(_dies_at_3, list(range(8)), 2) as done:
+            list(done)
+
+
+def _request(i: int) -> Request:
+    return Request("m", (("user", f"question {i}"),))
+
+
+def test_workers_and_the_run_share_a_response_cache(tmp_path):
+    """The workers write through connections of their own (one inherited across the fork would corrupt the
+    file or drop its locks); the run's own connection still works after them."""
+    cache = ResponseCache(tmp_path / "llm.sqlite")
+    cache.put(_request(0), Completion(["zero"], 1, 1, 0.0))
+
+    def answer(i: int) -> str:
+        assert cache.get(_request(0)) is not None
+        cache.put(_request(i), Completion([f"answer {i}"], 1, 1, 0.0), later=True)
+        cache.flush()
+        return cache.get(_request(i)).texts[0]
+
+    with ordered(answer, list(range(1, 9)), processes=2) as done:
+        assert list(done) == [f"answer {i}" for i in range(1, 9)]
+    cache.put(_request(9), Completion(["nine"], 1, 1, 0.0))
+    assert len(cache) == 10 and cache.paid_twice() == 0
+    cache.close()
+    reopened = ResponseCache(tmp_path / "llm.sqlite")
+    assert [reopened.get(_request(i)).texts[0] for i in (0, 4, 9)] == ["zero", "answer 4", "nine"]
+
+
+def test_a_forked_process_opens_a_connection_of_its_own(tmp_path):
+    opened: list[int] = []
+
+    def connect() -> sqlite3.Connection:
+        opened.append(os.getpid())
+        return sqlite3.connect(tmp_path / "x.sqlite", isolation_level=None)
+
+    conn = ProcessConnection(connect)
+    conn.db.execute("CREATE TABLE t (x)")
+    ours = id(conn.db)
+
+    def use(x: int) -> tuple[bool, int]:
+        conn.db.execute("INSERT INTO t VALUES (?)", (x,))
+        return id(conn.db) != ours, len(opened)
+
+    with ordered(use, [1, 2, 3, 4], processes=2) as done:
+        assert all(own and count == 2 for own, count in done), "each worker opened one connection of its own"
+    assert id(conn.db) == ours and opened == [os.getpid()]
+    assert sorted(x for (x,) in conn.db.execute("SELECT x FROM t")) == [1, 2, 3, 4]
