@@ -32,7 +32,7 @@ _in_worker = False
 
 
 def cores() -> int:
-    """The cores this process may run on (a SLURM job's or a container's share, not the whole machine's)."""
+    """The cores this process may run on (its affinity: a SLURM job's allocation, a taskset), not the machine's."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
@@ -46,6 +46,9 @@ def _start(parent: int) -> None:
     global _in_worker
     _in_worker = True
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # what a worker prints (a library's warning) goes straight to the terminal: the run's console wraps the
+    # streams under a lock that a thread of the run (its progress bar) may have held at the fork
+    sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
     if sys.platform == "linux":
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
     if os.getppid() != parent:  # the run died before the line above could take effect
