@@ -5,7 +5,8 @@
 - the offline Hindsight Planner eval of valid_unseen with a cold LLM cache and a warm encoder cache (the same
   command again in that workspace, with a fresh response cache and run folder) [<= 25 s wall];
 - with `--old COMMIT`: that commit's code (checked out with `git worktree` into a temporary folder) on the
-  same eval in the same workspace, and whether its episodes.jsonl is byte-identical to this code's.
+  same eval in the same workspace, whether its episodes.jsonl is byte-identical to this code's, and how many
+  episodes agree in every field both codes write (later schemas add fields).
   Without it, the figure recorded for the code before issue 11's speedups is printed beside.
 
     python benchmarks/bench_eval.py [--old eff3704] [--limit N]   (--limit: N episodes a split, a quick look)
@@ -14,12 +15,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 # that commit's warm-encoder eval of valid_unseen, 2 cores, unloaded (measured in the session that made it;
@@ -78,10 +81,22 @@ def main(old: str | None, limit: int | None) -> None:
             old_s, old_records = warm_eval(tree / "src", work, "old", cut)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=True)
+        pairs = zip(old_records.splitlines()[1:], new_records.splitlines()[1:], strict=True)
+        same = [agree(json.loads(a), json.loads(b)) for a, b in pairs]
         print(
-            f"{what}: {new_s:.1f} s, {old} {old_s:.1f} s: {new_s / old_s:.2f}x [<= 25 s]; "
-            f"episodes.jsonl byte-identical: {new_records == old_records}"
+            f"{what}: {new_s:.1f} s, {old} {old_s:.1f} s: {new_s / old_s:.2f}x [<= 25 s]; episodes.jsonl "
+            f"byte-identical: {new_records == old_records}; episodes that agree in every field both codes write: "
+            f"{sum(same)} of {len(same)}"
         )
+
+
+def agree(old: Any, new: Any) -> bool:
+    """Whether two records agree in every field both have (a later schema adds fields: a version, request keys)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        return all(agree(old[k], new[k]) for k in old.keys() & new.keys())
+    if isinstance(old, list) and isinstance(new, list):
+        return len(old) == len(new) and all(agree(a, b) for a, b in zip(old, new, strict=True))
+    return old == new
 
 
 if __name__ == "__main__":
