@@ -109,15 +109,21 @@ def environment(cfg: DictConfig) -> Environment:
 
 def make_pool(cfg: DictConfig) -> Path:
     """The ground-truth pool, written once per pool config: a finished one is reused, a stopped one resumed to
-    completion (the draw is seeded, so the resumed pool is the one an uninterrupted run writes)."""
+    completion (the draw is seeded, so the resumed pool is the one an uninterrupted run writes); its samples
+    are made over eval.processes worker processes."""
     path = Path(cfg.pool.path)
     head = header("pool", _node(cfg, "pool.per_type", "pool.seed", "executor", "data.split_file"))
     chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)
     env = environment(cfg)
+
+    async def sample(e: Episode) -> PoolSample:
+        return sample_record(e, env)
+
     with JsonlLog(path, head, expected=len(chosen)) as log:
-        for e in chosen:
-            if e.id not in log.done:
-                log.append(sample_record(e, env).to_dict())
+        todo = [e for e in chosen if e.id not in log.done]
+        with over_workers(cfg, None, sample, todo) as done:
+            for record in done:
+                log.append(record.to_dict())
     return path
 
 
