@@ -166,3 +166,18 @@ def test_missing_workspace_is_refused(tmp_path, monkeypatch):
     result = hplan("--workdir", "nowhere", "replay")
     assert result.exit_code == 2 and "workspace" in result.output and "nowhere" in result.output
     assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_in_a_stage_without_its_own_count_says_how_to_resume(monkeypatch):
+    """relabel and pool stop on Ctrl-C with the stage's own records whole; the CLI says so and how to resume."""
+    from hplan.stages import pipeline
+
+    def interrupted(cfg, tick):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "relabel", interrupted)
+    monkeypatch.setattr("sys.argv", ["hplan", "relabel", "pool.seed=3"])
+    result = CliRunner().invoke(app, ["relabel", "pool.seed=3"])
+    assert result.exit_code == 130, result.output
+    assert "stopped by Ctrl-C; what was finished is kept" in result.output
+    assert "resume with: hplan relabel pool.seed=3" in result.output

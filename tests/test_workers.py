@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import subprocess
+import sys
 
 import pytest
+from conftest import hears_ctrl_c
 
 from hplan.connections import ProcessConnection
 from hplan.errors import RunFailed
@@ -99,3 +102,37 @@ def test_a_forked_process_opens_a_connection_of_its_own(tmp_path):
         assert all(own and count == 2 for own, count in done), "each worker opened one connection of its own"
     assert id(conn.db) == ours and opened == [os.getpid()]
     assert sorted(x for (x,) in conn.db.execute("SELECT x FROM t")) == [1, 2, 3, 4]
+
+
+SECOND_CTRL_C = """
+import os, signal, sys, time
+from pathlib import Path
+from hplan.stages.workers import ordered
+
+stopping = Path(sys.argv[1])
+
+def work(i):
+    if i == 1:  # Ctrl-C, again and again, while the run waits for this item in its shutdown
+        while not stopping.exists():
+            time.sleep(0.01)
+        for _ in range(20):
+            os.kill(os.getppid(), signal.SIGINT)
+            time.sleep(0.01)
+    return i
+
+try:
+    with ordered(work, [0, 1, 2, 3], 2) as done:
+        for _ in done:
+            stopping.touch()
+            raise KeyboardInterrupt  # the first Ctrl-C
+except KeyboardInterrupt:
+    print("stopped")
+"""
+
+
+def test_a_second_ctrl_c_does_not_strand_the_workers(tmp_path):
+    """The run waits for the items in flight; Ctrl-C pressed again meanwhile must not cut that wait short, or
+    the workers are never told to stop and the run hangs at its exit."""
+    done = subprocess.run([sys.executable, "-c", SECOND_CTRL_C, str(tmp_path / "stopping")], capture_output=True,
+                          text=True, timeout=120, preexec_fn=hears_ctrl_c)  # fmt: skip
+    assert done.returncode == 0 and done.stdout == "stopped\n", done.stderr

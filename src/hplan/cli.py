@@ -57,7 +57,8 @@ errors = Console(stderr=True)
 
 
 def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn an HplanError into one red line on stderr and its exit code (2 for usage errors)."""
+    """Turn an HplanError into one red line on stderr and its exit code (2 for usage errors), and Ctrl-C into
+    one that says how to resume (exit 130)."""
 
     @wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -68,6 +69,10 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             if isinstance(exc, Interrupted | BudgetExceeded):
                 errors.print(f"resume with: {shlex.join(['hplan', *sys.argv[1:]])}", highlight=False, soft_wrap=True)
             raise typer.Exit(exc.exit_code) from None
+        except KeyboardInterrupt:  # a stage without a count of its own to report (pool, relabel)
+            errors.print("[bold red]error:[/] stopped by Ctrl-C; what was finished is kept", highlight=False)
+            errors.print(f"resume with: {shlex.join(['hplan', *sys.argv[1:]])}", highlight=False, soft_wrap=True)
+            raise typer.Exit(Interrupted.exit_code) from None
         except PermissionError as exc:
             # reading or writing: the data layer names unreadable inputs itself, so this is mostly an output
             errors.print(

@@ -14,6 +14,7 @@ import ctypes
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -64,7 +65,8 @@ def _run(index: int) -> Any:
 def ordered(work: Callable[[T], R], items: Sequence[T], processes: int) -> Iterator[Iterator[R]]:
     """`work` of each of `items`, in order: in this process for one process or one item, else over up to
     `processes` forked workers, each taking the next item when it is done. Leaving the block hands out no
-    more items and waits for those in flight. A worker that dies (killed, out of memory) fails the run."""
+    more items and waits for those in flight (a second Ctrl-C does not cut that short). A worker that dies
+    (killed, out of memory) fails the run."""
     global _job
     if processes <= 1 or len(items) <= 1:
         yield map(work, items)
@@ -76,8 +78,22 @@ def ordered(work: Callable[[T], R], items: Sequence[T], processes: int) -> Itera
     try:
         yield _results(pool.map(_run, range(len(items))))
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        with _deaf_to_ctrl_c():  # a second Ctrl-C cutting this short would leave the workers waiting for work
+            pool.shutdown(wait=True, cancel_futures=True)
         _job = None
+
+
+@contextmanager
+def _deaf_to_ctrl_c() -> Iterator[None]:
+    """Ctrl-C ignored inside (where this thread may set signal handlers: the main thread)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _results(results: Iterator[R]) -> Iterator[R]:
@@ -85,6 +101,6 @@ def _results(results: Iterator[R]) -> Iterator[R]:
         yield from results
     except BrokenProcessPool:
         raise RunFailed(
-            "a worker process died (killed, or out of memory): what was finished is kept; run the same command "
-            "again to resume, with eval.processes=1 to run in one process"
+            "a worker process died (killed by a signal: out of memory, or a crash it printed above): what was "
+            "finished is kept; run the same command again to resume, with eval.processes=1 to run in one process"
         ) from None
