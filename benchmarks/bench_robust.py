@@ -3,7 +3,7 @@
 - the time overhead of crash-safe writing (each record appended whole and fsynced as it completes) on a
   500-episode offline eval, against the same run keeping its records in memory and writing them at the end
   [<= 5 %], both with a warm response cache, measured in one run;
-- a 2-worker joblib sweep (two shards, then `hplan merge`) against the same episodes in one process.
+- a 2-job joblib sweep (two shards, then `hplan merge`) against the same episodes in one eval.
 
 Uses the project's default pool, collection and hindsight pool (made first when missing).
 Run: `python benchmarks/bench_robust.py` (part of `make bench`).
@@ -28,7 +28,10 @@ SWEEP_EPISODES = 200
 def timed_eval(cfg, durable: bool) -> float:
     appended = JsonlLog.append
     if not durable:
-        JsonlLog.append = lambda self, record: (self.records.append(record), self.done.add(record[self.key]))
+        JsonlLog.append = lambda self, *records: (
+            self.records.extend(records),
+            self.done.update(r[self.key] for r in records),
+        )
     try:
         start = time.perf_counter()
         pipeline.evaluate(cfg, "valid_unseen")
@@ -83,12 +86,13 @@ def bench_sweep() -> None:
             capture_output=True,
         )
         two = time.perf_counter() - start
-        same = (Path(tmp) / "one" / "hindsight-valid_unseen" / "metrics.json").read_text() == (
-            Path(tmp) / "two" / "hindsight-valid_unseen" / "metrics.json"
+        run = f"hindsight-valid_unseen-first{SWEEP_EPISODES}"
+        same = (Path(tmp) / "one" / run / "metrics.json").read_text() == (
+            Path(tmp) / "two" / run / "metrics.json"
         ).read_text()
     print(
-        f"{SWEEP_EPISODES} episodes: one process {one:.1f} s, 2-worker joblib sweep + merge {two:.1f} s "
-        f"(speed-up {one / two:.2f}x on this machine's cores; merged metrics identical: {same})"
+        f"{SWEEP_EPISODES} episodes: one eval (its own worker processes) {one:.1f} s, 2-job joblib sweep + merge "
+        f"{two:.1f} s (speed-up {one / two:.2f}x on this machine's cores; merged metrics identical: {same})"
     )
 
 
