@@ -13,28 +13,35 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pandas as pd
 
 from hplan.alfred.dataset import config_episodes
 from hplan.config import compose
+from hplan.env import GoalScore
 from hplan.intervals import compare_records, intervals
+from hplan.records import EpisodeRecord
+from hplan.results import frame
 
 
-def records(split: str, seed: int) -> list[dict]:
-    """Records of every episode of `split` with the split's own trials and task types and random outcomes."""
+def records(split: str, seed: int) -> pd.DataFrame:
+    """The episode frame (`hplan.results.frame`) of every episode of `split`, with the split's own trials and
+    task types and random outcomes."""
     rng = np.random.default_rng(seed)
     out = []
     for e in config_episodes(compose().data, split):
         total = int(rng.integers(1, 5))
         satisfied = int(rng.integers(0, total + 1))
         out.append(
-            {
+            EpisodeRecord(
                 **e.ids(),
-                "goal": {"satisfied": satisfied, "total": total, "success": satisfied == total},
-                "expert_len": e.trial.low_len,
-                "low_steps": int(rng.integers(1, 600)),
-            }
+                planner="bench",
+                goal=GoalScore(satisfied, total),
+                end_reason="stop",
+                expert_len=e.trial.low_len,
+                low_steps=int(rng.integers(1, 600)),
+            )
         )
-    return out
+    return frame(out)
 
 
 def timed(fn, *args) -> tuple[float, float, object]:
@@ -50,7 +57,7 @@ def timed(fn, *args) -> tuple[float, float, object]:
 def main() -> None:
     split = "valid_seen"
     a, b = records(split, 0), records(split, 1)
-    trials = len({r["trial_id"] for r in a})
+    trials = a["trial_id"].nunique()
     first, best, ci = timed(intervals, a)
     first_paired, best_paired, paired = timed(compare_records, a, b)
     print(
