@@ -7,6 +7,7 @@ import os
 import sqlite3
 import subprocess
 import sys
+import threading
 
 import pytest
 from conftest import hears_ctrl_c
@@ -27,6 +28,25 @@ def test_results_come_back_in_order_from_the_workers():
         results = list(done)
     assert [r for r, _ in results] == [x * x for x in range(40)]
     assert os.getpid() not in {pid for _, pid in results}, "the items ran in worker processes"
+
+
+def _negate(x: int) -> tuple[int, int]:
+    return -x, os.getpid()
+
+
+def test_two_runs_in_two_threads_each_get_their_own_work():
+    got: dict[str, list[int]] = {}
+
+    def run(name: str, work) -> None:
+        with ordered(work, list(range(30)), processes=2) as done:
+            got[name] = [r for r, _ in done]
+
+    threads = [threading.Thread(target=run, args=a) for a in (("square", _square), ("negate", _negate))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert got == {"square": [x * x for x in range(30)], "negate": [-x for x in range(30)]}
 
 
 def test_one_process_or_one_item_runs_here():

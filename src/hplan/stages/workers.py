@@ -27,8 +27,10 @@ from hplan.errors import RunFailed
 T = TypeVar("T")
 R = TypeVar("R")
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
-# the work and its items: set before the workers are forked, so that they inherit them (only an item's index is sent)
+# the work and its items while the workers are forked, so that they inherit them (only an item's index is sent);
+# the lock keeps another thread's run from changing them until the fork is done
 _job: tuple[Callable[[Any], Any], Sequence[Any]] | None = None
+_forking = threading.Lock()
 _in_worker = False
 
 
@@ -71,16 +73,20 @@ def ordered(work: Callable[[T], R], items: Sequence[T], processes: int) -> Itera
     if processes <= 1 or len(items) <= 1:
         yield map(work, items)
         return
-    _job = (work, items)
     pool = ProcessPoolExecutor(
         min(processes, len(items)), mp_context=get_context("fork"), initializer=_start, initargs=(os.getpid(),)
     )
     try:
-        yield _results(pool.map(_run, range(len(items))))
+        with _forking:
+            _job = (work, items)
+            try:
+                results = pool.map(_run, range(len(items)))  # with fork, the first submit starts every worker
+            finally:
+                _job = None
+        yield _results(results)
     finally:
         with _deaf_to_ctrl_c():  # a second Ctrl-C cutting this short would leave the workers waiting for work
             pool.shutdown(wait=True, cancel_futures=True)
-        _job = None
 
 
 @contextmanager
