@@ -1,9 +1,9 @@
 """An offline eval's results depend on nothing but its command (issue 9 item 2, issue 11 §2): from fresh
 caches, runs with 1, 2 or 4 threads, in one process or over 2 or 3 worker processes, write the same
-episodes.jsonl and metrics.json, byte for byte; and with
-fresh response caches (the encoder's vectors, already shown not to depend on threads, copied from the first
-run), so do a run after a shorter one (--limit 3, its own folder, whose episodes are the longer run's first)
-and a run killed with SIGKILL after k records (its workers die with it) and rerun.
+episodes.jsonl and metrics.json, byte for byte; and with fresh response caches (the encoder's vectors, already
+shown not to depend on threads, copied from the first run), so do a run after a shorter one (--limit 3, its own
+folder, whose episodes are the longer run's first) and a run killed with SIGKILL after k records (its workers
+die with it) and rerun.
 """
 
 from __future__ import annotations

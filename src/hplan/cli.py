@@ -11,7 +11,7 @@ import sys
 from collections.abc import Callable
 from functools import partial, wraps
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import typer
 from omegaconf import OmegaConf
@@ -65,14 +65,9 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
         try:
             return fn(*args, **kwargs)
         except HplanError as exc:
-            errors.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
-            if isinstance(exc, Interrupted | BudgetExceeded):
-                errors.print(f"resume with: {shlex.join(['hplan', *sys.argv[1:]])}", highlight=False, soft_wrap=True)
-            raise typer.Exit(exc.exit_code) from None
+            _fail(exc)
         except KeyboardInterrupt:  # a stage without a count of its own to report (pool, relabel)
-            errors.print("[bold red]error:[/] stopped by Ctrl-C; what was finished is kept", highlight=False)
-            errors.print(f"resume with: {shlex.join(['hplan', *sys.argv[1:]])}", highlight=False, soft_wrap=True)
-            raise typer.Exit(Interrupted.exit_code) from None
+            _fail(Interrupted("stopped by Ctrl-C; what was finished is kept"))
         except PermissionError as exc:
             # reading or writing: the data layer names unreadable inputs itself, so this is mostly an output
             errors.print(
@@ -84,6 +79,14 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             raise typer.Exit(2) from None
 
     return wrapper
+
+
+def _fail(exc: HplanError) -> NoReturn:
+    """The error's red line, how to resume a run that stopped, and its exit code."""
+    errors.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    if isinstance(exc, Interrupted | BudgetExceeded):
+        errors.print(f"resume with: {shlex.join(['hplan', *sys.argv[1:]])}", highlight=False, soft_wrap=True)
+    raise typer.Exit(exc.exit_code) from None
 
 
 def episodes_of(cfg: Any, split: str, limit: int | None = None) -> list[Episode]:

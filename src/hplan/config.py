@@ -111,7 +111,7 @@ class EvalConfig:
     limit: int | None = None
     dir: str = "runs/eval/offline"
     concurrency: int = 8  # episodes planned at once (LLM calls overlap; the offline backend gains nothing)
-    # worker processes for the pool and free answers (offline backend, oracle): null, one per core this process has
+    # worker processes where answers are free (offline backend, oracle): null, one per core this process may use
     processes: int | None = None
     shard: int = 0  # this run's share of the episodes: every num_shards-th, from shard
     num_shards: int = 1

@@ -41,8 +41,8 @@ eval:
   # (<planner>-<split>[-first<N>][-shard<i>of<n>]: hplan.stages.pipeline.eval_dir)
   dir: ${runs_dir}/eval/${hplan_slug:${llm.model}}/seed${pool.seed}
   concurrency: 8
-  # worker processes for the pool, and where answers are free (the offline backend, the oracle): null, one
-  # per core this process may use; a model behind an API runs in one process (its budget is one process's)
+  # worker processes where answers are free (the offline backend, the oracle): null, one per core this
+  # process may use; a model behind an API runs in one process (its budget is one process's to keep)
   processes: null
   shard: 0
   num_shards: 1

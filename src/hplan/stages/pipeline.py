@@ -109,21 +109,15 @@ def environment(cfg: DictConfig) -> Environment:
 
 def make_pool(cfg: DictConfig) -> Path:
     """The ground-truth pool, written once per pool config: a finished one is reused, a stopped one resumed to
-    completion (the draw is seeded, so the resumed pool is the one an uninterrupted run writes); its samples
-    are made over eval.processes worker processes."""
+    completion (the draw is seeded, so the resumed pool is the one an uninterrupted run writes)."""
     path = Path(cfg.pool.path)
     head = header("pool", _node(cfg, "pool.per_type", "pool.seed", "executor", "data.split_file"))
     chosen = choose(episodes(cfg, "train"), cfg.pool.per_type, cfg.pool.seed)
     env = environment(cfg)
-
-    async def sample(e: Episode) -> PoolSample:
-        return sample_record(e, env)
-
     with JsonlLog(path, head, expected=len(chosen)) as log:
-        todo = [e for e in chosen if e.id not in log.done]
-        with over_workers(cfg, None, sample, todo) as done:
-            for record in done:
-                log.append(record.to_dict())
+        for e in chosen:
+            if e.id not in log.done:
+                log.append(sample_record(e, env).to_dict())
     return path
 
 
@@ -205,19 +199,14 @@ def run_all(
     try:
         with over_workers(cfg, backend, run, chunks) as done:
             for results in done:
-                stop = next((r for r in results if isinstance(r, BudgetExceeded)), None)
-                kept = []
-                for result in results:
-                    if isinstance(result, BaseException):
-                        if isinstance(result, BudgetExceeded):
-                            continue
-                        raise result
-                    kept.append(result)
-                if stop is not None:
+                failed = [r for r in results if isinstance(r, BaseException) and not isinstance(r, BudgetExceeded)]
+                if failed:
+                    raise failed[0]
+                if stop := next((r for r in results if isinstance(r, BudgetExceeded)), None):
                     raise BudgetExceeded(f"{stop} ({len(log.done)} episodes done, the rest left for a resumed run)")
-                written = [r.to_dict() for r in kept]
+                written = [r.to_dict() for r in results]
                 log.append(*written)  # one write and one fsync for the chunk, each record whole
-                appended.extend(kept)
+                appended.extend(results)
                 for record in written:
                     tick(record)
     except KeyboardInterrupt:
