@@ -15,25 +15,26 @@ import os
 import re
 import stat
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from hplan.alfred.rollout import Subgoal, expert_rollout
 from hplan.alfred.vocab import INTERACTIONS, OBJECT_TYPES, TASK_TYPES, type_of_id
 from hplan.config import DataConfig
 from hplan.errors import DataError, HplanError, UsageError
 
-INDEX_VERSION = 5  # bump whenever what the index holds (or what a valid trajectory is) changes
+INDEX_VERSION = 6  # bump whenever what the index holds (or what a valid trajectory is) changes
 PDDL_KEYS = ("object_target", "parent_target", "toggle_target", "mrecep_target", "object_sliced")
 MAX_FILE_MB = DataConfig.max_file_mb
 REDOWNLOAD = "re-download this trajectory or fix the file"
 SPLIT_FIX = "point data.split_file at ALFRED's oct21.json"
 
 
-@dataclass(frozen=True)
-class Pose:
-    """An object instance from `scene.object_poses`: its ALFRED objectId, type and position."""
+class Pose(NamedTuple):
+    """An object instance from `scene.object_poses`: its ALFRED objectId, type and position. A named tuple,
+    not a dataclass: a split holds ~35 of them a trial, and the index stores and rebuilds them as rows."""
 
     id: str
     type: str
@@ -71,7 +72,13 @@ class Trial:
     annotations: tuple[tuple[str, tuple[str, ...]], ...]  # (task_desc, high_descs) per annotation
     expert: tuple[Subgoal, ...]  # interactions with their instance ids, then Stop
     low_len: int  # L: len(plan.low_actions), navigation included
-    scene: SceneSpec
+    scene_json: str = field(repr=False)  # the SceneSpec as the index keeps it: see `scene`
+
+    @cached_property
+    def scene(self) -> SceneSpec:
+        """The trial's scene, decoded on first use: the scenes (their object poses) are most of a split's
+        index, and a command reads few of them (the pool: 140 of 6,224 train trials)."""
+        return _scene_from_index(json.loads(self.scene_json))
 
     @property
     def trial_id(self) -> str:
@@ -407,7 +414,7 @@ def _trial_from_json(data: dict, split: str, task: str) -> Trial:
         annotations=annotations,
         expert=tuple(expert),
         low_len=len(plan["low_actions"]),
-        scene=spec,
+        scene_json=json.dumps(asdict(spec), separators=(",", ":"), allow_nan=False),
     )
 
 
@@ -463,19 +470,21 @@ def _index_path(cache_dir: Path, root: Path, split: str) -> Path:
     return cache_dir / f"index-{split}-{tag}.json"
 
 
-def _trial_from_index(d: dict) -> Trial:
-    s = d["scene"]
-    scene = SceneSpec(
+def _scene_from_index(s: dict) -> SceneSpec:
+    return SceneSpec(
         floor_plan=s["floor_plan"],
         agent_x=s["agent_x"],
         agent_z=s["agent_z"],
-        poses=tuple(Pose(**p) for p in s["poses"]),
+        poses=tuple(Pose(*p) for p in s["poses"]),
         object_toggles=tuple(tuple(t) for t in s["object_toggles"]),
         dirty_and_empty=s["dirty_and_empty"],
         pickup_sources=tuple(tuple(p) for p in s["pickup_sources"]),
         mentioned_ids=tuple(s["mentioned_ids"]),
         starts_in=tuple(tuple(p) for p in s["starts_in"]),
     )
+
+
+def _trial_from_index(d: dict) -> Trial:
     return Trial(
         split=d["split"],
         task=d["task"],
@@ -484,7 +493,7 @@ def _trial_from_index(d: dict) -> Trial:
         annotations=tuple((a[0], tuple(a[1])) for a in d["annotations"]),
         expert=tuple(Subgoal(**g) for g in d["expert"]),
         low_len=d["low_len"],
-        scene=scene,
+        scene_json=d["scene_json"],
     )
 
 
