@@ -25,6 +25,7 @@ from hplan.llm.cache import ResponseCache, request_key
 from hplan.llm.server import LoopbackServer
 from hplan.models import Models
 from hplan.planner.prompt import MAX_TOKENS, parse_messages
+from hplan.retrieval import SentenceEncoder
 from hplan.stages import pipeline
 
 litellm = pytest.importorskip("litellm", reason="the estimate counts tokens with litellm")
@@ -110,9 +111,11 @@ def test_nothing_is_a_hit_when_the_target_caches_nothing(base, six, replies):
     assert uncached.prompt_tokens > cached.prompt_tokens  # every repeat is sent again
 
 
-def test_a_sample_is_every_kth_episode_scaled_to_the_split(base, six):
+def test_a_sample_is_every_kth_episode_scaled_to_the_split(base, six, monkeypatch):
     _, records = six
     args = [*base, "llm=gpt-4-turbo", "planner=no_hindsight", "eval.limit=6"]
+    # the user's run encoded every text the private one needs: it starts with their vectors, loads no model
+    monkeypatch.setattr(SentenceEncoder, "model", property(lambda _: pytest.fail("the encoder's model was loaded")))
     bill = estimate(args, split="valid_unseen", limit=3)
     assert [r.stage for r in bill.rows] == ["eval"]  # no_hindsight needs no hindsight pool
     [row] = bill.rows

@@ -248,6 +248,24 @@ def test_a_vector_store_serves_every_text_once_computed_without_loading_the_mode
     assert retrieval.VectorStore.of("another-model", tmp_path).get(TEXTS) == {}
 
 
+def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
+    theirs, mine = tmp_path / "theirs", tmp_path / "mine"
+    vectors = {t: np.full(4, i, dtype=np.float32) for i, t in enumerate(TEXTS)}
+    retrieval.VectorStore.of("m", theirs).put(vectors)  # its connection is closed as it goes
+    before = {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in theirs.iterdir()}
+    store = retrieval.VectorStore.of("m", mine)
+    store.put({TEXTS[0]: vectors[TEXTS[0]]})
+    store.add_from(retrieval.VectorStore.path_of("m", theirs))
+    got = store.get(TEXTS)
+    assert got.keys() == vectors.keys() and all(np.array_equal(got[t], v) for t, v in vectors.items())
+    assert {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in theirs.iterdir()} == before  # no -wal left
+    damaged = tmp_path / "damaged.sqlite"
+    damaged.write_bytes(b"not a database" * 100)
+    with pytest.raises(UsageError, match=f"{damaged}: not a usable store of encoder vectors"):
+        store.add_from(damaged)
+    assert store.get(TEXTS).keys() == vectors.keys()  # and this store is still whole and usable
+
+
 def test_a_damaged_vector_store_is_a_clear_error(tmp_path):
     path = tmp_path / "vectors.sqlite"
     path.write_bytes(b"not a database" * 100)

@@ -46,6 +46,7 @@ from hplan.llm.cache import ResponseCache, request_key
 from hplan.models import backend_class
 from hplan.planner.offline import OfflineBackend
 from hplan.planner.prompt import role_of
+from hplan.retrieval import VectorStore, encoder_name
 from hplan.stages import pipeline
 from hplan.tables import SPLITS, TABLES
 
@@ -218,7 +219,9 @@ def estimate(
     with tempfile.TemporaryDirectory(prefix="hplan-estimate-") as tmp, _replies(Path(tmp)) as replies:
         private = [*rest, *_private(Path(tmp))]
         cfg = compose(private)
-        _pool(cfg, Path(compose(rest).pool.path))
+        theirs = compose(rest)
+        _pool(cfg, Path(theirs.pool.path))
+        _vectors(cfg, Path(theirs.encoder.cache_dir))
         pool = len(pipeline.read_records(Path(cfg.pool.path), "few-shot pool", "hplan pool"))
         tasks = min(pool, cfg.collect.limit or pool)  # the pool tasks the target collects and relabels
         collected = min(tasks, limit or tasks)
@@ -274,6 +277,15 @@ def _pool(cfg: DictConfig, theirs: Path) -> None:
         except UsageError:
             Path(cfg.pool.path).unlink()
     pipeline.make_pool(cfg)
+
+
+def _vectors(cfg: DictConfig, theirs: Path) -> None:
+    """The private encoder cache starts with the vectors of the user's (only read), so that the run encodes
+    only texts no run of theirs has: the encoder is not loaded at all when they have every one."""
+    name = encoder_name(cfg.encoder.model)
+    store = VectorStore.path_of(name, theirs)
+    if store.is_file():
+        VectorStore.of(name, Path(cfg.encoder.cache_dir)).add_from(store)
 
 
 @contextmanager

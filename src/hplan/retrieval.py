@@ -145,12 +145,18 @@ def load_encoder(
     hub name for sentence-transformers (downloaded into `cache_dir`). With `store`, its vectors are kept in
     a `VectorStore` in `cache_dir`, so that a text is encoded once across runs."""
     cache_dir = Path(cache_dir)
-    if model in {PACKAGED_MODEL, f"sentence-transformers/{PACKAGED_MODEL}"}:
+    name = encoder_name(model)
+    if name == PACKAGED_MODEL:
         os.environ["HF_HUB_OFFLINE"] = "1"
-        name, source, hub = PACKAGED_MODEL, str(_packaged_model_dir(cache_dir)), None
+        source, hub = str(_packaged_model_dir(cache_dir)), None
     else:
-        name, source, hub = model, model, cache_dir
+        source, hub = model, cache_dir
     return SentenceEncoder(name, source, hub, VectorStore.of(name, cache_dir) if store else None)
+
+
+def encoder_name(model: str) -> str:
+    """The name an encoder's caches are filed under: the packaged model's one name, however it is given."""
+    return PACKAGED_MODEL if model in {PACKAGED_MODEL, f"sentence-transformers/{PACKAGED_MODEL}"} else model
 
 
 def _packaged_model_dir(cache_dir: Path) -> Path:
@@ -185,7 +191,7 @@ class VectorStore:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._conn = ProcessConnection(self._connect)
         except (OSError, sqlite3.DatabaseError) as error:
-            raise self._unusable(error) from None
+            raise _unusable(self.path, error) from None
 
     def _connect(self) -> sqlite3.Connection:
         db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
@@ -201,9 +207,31 @@ class VectorStore:
 
     @classmethod
     def of(cls, model: str, cache_dir: Path) -> VectorStore:
-        """The store of `model`'s vectors in `cache_dir`."""
+        """The store of `model`'s vectors in `cache_dir` (made when there is none)."""
+        return cls(cls.path_of(model, cache_dir))
+
+    @staticmethod
+    def path_of(model: str, cache_dir: Path) -> Path:
+        """Where the store of `model`'s vectors in `cache_dir` is."""
         tag = hashlib.sha256(json.dumps([model, EMBEDDING_FORMAT]).encode()).hexdigest()[:16]
-        return cls(cache_dir / f"vectors-{tag}.sqlite")
+        return cache_dir / f"vectors-{tag}.sqlite"
+
+    def add_from(self, path: Path) -> None:
+        """Add the vectors of the store file at `path`, which is only read (and must exist): each text's vector
+        depends on the text alone, so they are the vectors this store would be given."""
+        with self._lock:
+            try:
+                self._db.execute("ATTACH DATABASE ? AS other", (str(path),))
+                try:
+                    self._db.execute("BEGIN IMMEDIATE")
+                    self._db.execute("INSERT OR IGNORE INTO vectors SELECT text, vector FROM other.vectors")
+                    self._db.execute("COMMIT")
+                finally:
+                    if self._db.in_transaction:
+                        self._db.execute("ROLLBACK")
+                    self._db.execute("DETACH DATABASE other")
+            except sqlite3.DatabaseError as error:
+                raise _unusable(path, error) from None
 
     def get(self, texts: Sequence[str]) -> dict[str, np.ndarray]:
         """The stored vectors of those of `texts` the store holds."""
@@ -235,13 +263,14 @@ class VectorStore:
             except sqlite3.DatabaseError as error:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
-                raise self._unusable(error) from None
+                raise _unusable(self.path, error) from None
 
-    def _unusable(self, error: Exception) -> UsageError:
-        return UsageError(
-            f"{self.path}: not a usable store of encoder vectors ({error}): move it aside, or set "
-            "encoder.cache_dir to another folder (the vectors are computed again)"
-        )
+
+def _unusable(path: Path, error: Exception) -> UsageError:
+    return UsageError(
+        f"{path}: not a usable store of encoder vectors ({error}): move it aside, or set "
+        "encoder.cache_dir to another folder (the vectors are computed again)"
+    )
 
 
 def cached_embeddings(encoder: Encoder, texts: Sequence[str], path: str | Path) -> np.ndarray:
