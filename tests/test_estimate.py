@@ -8,8 +8,10 @@ import asyncio
 import gc
 import json
 import shutil
+import sqlite3
 from collections import Counter
 from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,7 +27,7 @@ from hplan.llm.cache import ResponseCache, request_key
 from hplan.llm.server import LoopbackServer
 from hplan.models import Models
 from hplan.planner.prompt import MAX_TOKENS, parse_messages
-from hplan.retrieval import SentenceEncoder
+from hplan.retrieval import SentenceEncoder, VectorStore, encoder_name
 from hplan.stages import pipeline
 
 litellm = pytest.importorskip("litellm", reason="the estimate counts tokens with litellm")
@@ -111,9 +113,22 @@ def test_nothing_is_a_hit_when_the_target_caches_nothing(base, six, replies):
     assert uncached.prompt_tokens > cached.prompt_tokens  # every repeat is sent again
 
 
-def test_a_sample_is_every_kth_episode_scaled_to_the_split(base, six, monkeypatch):
+def ended(base: list[str], tmp_path: Path) -> Path:
+    """A copy of the encoder cache `base` names, as a workspace's is once its runs have ended (no write-ahead
+    log beside the store): SQLite's backup, whole while other tests write to the original."""
+    cfg = compose(base)
+    name = encoder_name(cfg.encoder.model)
+    src, dest = (VectorStore.path_of(name, d) for d in (Path(cfg.encoder.cache_dir), tmp_path / "encoders"))
+    dest.parent.mkdir()
+    with closing(sqlite3.connect(src)) as a, closing(sqlite3.connect(dest)) as b:
+        a.backup(b)
+    return dest.parent
+
+
+def test_a_sample_is_every_kth_episode_scaled_to_the_split(base, six, tmp_path, monkeypatch):
     _, records = six
-    args = [*base, "llm=gpt-4-turbo", "planner=no_hindsight", "eval.limit=6"]
+    encoders = ended(base, tmp_path)
+    args = [*base, "llm=gpt-4-turbo", "planner=no_hindsight", "eval.limit=6", f"encoder.cache_dir={encoders}"]
     # the user's run encoded every text the private one needs: it starts with their vectors, loads no model
     monkeypatch.setattr(SentenceEncoder, "model", property(lambda _: pytest.fail("the encoder's model was loaded")))
     bill = estimate(args, split="valid_unseen", limit=3)

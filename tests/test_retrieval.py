@@ -4,6 +4,7 @@ before or the thread count) and the legal-space mapper."""
 
 from __future__ import annotations
 
+import gc
 import importlib.util
 import math
 import os
@@ -248,17 +249,29 @@ def test_a_vector_store_serves_every_text_once_computed_without_loading_the_mode
     assert retrieval.VectorStore.of("another-model", tmp_path).get(TEXTS) == {}
 
 
+def files(folder: Path) -> dict[str, tuple[int, int]]:
+    return {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in folder.iterdir()}
+
+
 def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
     theirs, mine = tmp_path / "theirs", tmp_path / "mine"
     vectors = {t: np.full(4, i, dtype=np.float32) for i, t in enumerate(TEXTS)}
-    retrieval.VectorStore.of("m", theirs).put(vectors)  # its connection is closed as it goes
-    before = {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in theirs.iterdir()}
+    retrieval.VectorStore.of("m", theirs).put(vectors)
+    gc.collect()  # that store's connection closes, as a run's does when it ends: no write-ahead log is left
+    assert [p.name for p in theirs.iterdir()] == [retrieval.VectorStore.path_of("m", theirs).name]
+    before = files(theirs)
     store = retrieval.VectorStore.of("m", mine)
     store.put({TEXTS[0]: vectors[TEXTS[0]]})
     store.add_from(retrieval.VectorStore.path_of("m", theirs))
     got = store.get(TEXTS)
     assert got.keys() == vectors.keys() and all(np.array_equal(got[t], v) for t, v in vectors.items())
-    assert {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in theirs.iterdir()} == before  # no -wal left
+    assert files(theirs) == before  # no -wal left behind
+    live = retrieval.VectorStore.of("m", tmp_path / "live")  # open, with a write-ahead log: not even read
+    live.put({"another text": vectors[TEXTS[0]]})
+    before = files(live.path.parent)
+    store.add_from(live.path)
+    assert "another text" not in store.get(["another text"])
+    assert files(live.path.parent) == before
     damaged = tmp_path / "damaged.sqlite"
     damaged.write_bytes(b"not a database" * 100)
     with pytest.raises(UsageError, match=f"{damaged}: not a usable store of encoder vectors"):

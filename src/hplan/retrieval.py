@@ -217,8 +217,12 @@ class VectorStore:
         return cache_dir / f"vectors-{tag}.sqlite"
 
     def add_from(self, path: Path) -> None:
-        """Add the vectors of the store file at `path`, which is only read (and must exist): each text's vector
-        depends on the text alone, so they are the vectors this store would be given."""
+        """Add the vectors of the store file at `path` (it must exist), which is only read: each text's vector
+        depends on the text alone, so they are the vectors this store would be given. A store with a
+        write-ahead log beside it (a run has it open, or was killed) is left alone, and nothing is taken: the
+        last connection to close would fold that log into the file."""
+        if path.with_name(path.name + "-wal").exists():
+            return
         with self._lock:
             try:
                 self._db.execute("ATTACH DATABASE ? AS other", (str(path),))
