@@ -279,6 +279,23 @@ def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
     assert store.get(TEXTS).keys() == vectors.keys()  # and this store is still whole and usable
 
 
+def test_a_store_stopped_while_writing_keeps_nothing_of_that_write_and_stays_usable(tmp_path):
+    store = retrieval.VectorStore(tmp_path / "vectors.sqlite")
+
+    def stopped():
+        yield "a", np.zeros(4, dtype=np.float32)
+        raise KeyboardInterrupt  # Ctrl-C while the rows are inserted
+
+    class Stopped(dict):
+        def items(self):
+            return stopped()
+
+    with pytest.raises(KeyboardInterrupt):
+        store.put(Stopped())
+    store.put({"b": np.ones(4, dtype=np.float32)})  # no "cannot start a transaction within a transaction"
+    assert store.get(["a", "b"]).keys() == {"b"}
+
+
 def test_a_damaged_vector_store_is_a_clear_error(tmp_path):
     path = tmp_path / "vectors.sqlite"
     path.write_bytes(b"not a database" * 100)

@@ -261,13 +261,17 @@ class VectorStore:
 
     @contextmanager
     def _guard(self) -> Iterator[None]:
+        """One use of the store at a time; whatever stops it midway (an error, a Ctrl-C) rolls back its open
+        transaction, so that the connection is not left inside one."""
         with self._lock:
             try:
                 yield
-            except sqlite3.DatabaseError as error:
+            except BaseException as error:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
-                raise _unusable(self.path, error) from None
+                if isinstance(error, sqlite3.DatabaseError):
+                    raise _unusable(self.path, error) from None
+                raise
 
 
 def _unusable(path: Path, error: Exception) -> UsageError:
