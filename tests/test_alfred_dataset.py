@@ -73,6 +73,13 @@ def test_index_is_reused_and_rebuilt_when_a_file_changes(alfred_root, valid_seen
     os.utime(traj, (later, later))
     episodes = load_episodes(root, "splits/oct21.json", "valid_seen", cache)
     assert episodes[0].task_desc == "a changed description"
+    # an index edited where it still parses (a scene is decoded only when first used) is rebuilt, not trusted
+    scene = episodes[0].trial.scene
+    edited = index.read_bytes().replace(b'\\"floor_plan\\":\\"', b'\\"floor_plan\\":1,\\"x\\":\\"', 1)
+    assert edited != index.read_bytes()
+    index.write_bytes(edited)
+    assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial.scene == scene
+    assert index.read_bytes() != edited
 
 
 def test_check_lists_every_problem_and_goes_on(alfred_root, valid_seen, tmp_path):

@@ -25,7 +25,7 @@ from hplan.alfred.vocab import INTERACTIONS, OBJECT_TYPES, TASK_TYPES, type_of_i
 from hplan.config import DataConfig
 from hplan.errors import DataError, HplanError, UsageError
 
-INDEX_VERSION = 6  # bump whenever what the index holds (or what a valid trajectory is) changes
+INDEX_VERSION = 7  # bump whenever what the index holds (or what a valid trajectory is) changes
 PDDL_KEYS = ("object_target", "parent_target", "toggle_target", "mrecep_target", "object_sliced")
 MAX_FILE_MB = DataConfig.max_file_mb
 REDOWNLOAD = "re-download this trajectory or fix the file"
@@ -506,22 +506,28 @@ def load_trials(
     index = _index_path(cache_dir, root, split)
     try:
         # the index holds less than its sources: that bounds what a damaged or swapped one may make us read
-        cached = read_json(index, sum(size for _, size, _ in stamp) / 2**20, "the index", "")
-        if cached.get("version") == INDEX_VERSION and cached.get("stamp") == stamp:
-            return {d["task"]: _trial_from_index(d) for d in cached["trials"]}
-    except (HplanError, AttributeError, KeyError, TypeError):
+        cap = sum(size for _, size, _ in stamp) / 2**20
+        head, _, body = read_data_file(index, cap, "the index", "").partition(b"\n")
+        meta = json.loads(head)
+        if meta == {"version": INDEX_VERSION, "stamp": stamp, "sha256": hashlib.sha256(body).hexdigest()}:
+            return {d["task"]: _trial_from_index(d) for d in json.loads(body)}
+    except (HplanError, ValueError, AttributeError, KeyError, TypeError):
         pass  # absent, stale or corrupt: rebuild it below
     trials = {t: parse_trial(trial_path(root, split, t), split, t, max_file_mb) for t in tasks}
-    payload = {"version": INDEX_VERSION, "stamp": stamp, "trials": [asdict(t) for t in trials.values()]}
-    _write_index(index, payload)
+    _write_index(index, stamp, [asdict(t) for t in trials.values()])
     return trials
 
 
-def _write_index(path: Path, payload: dict) -> None:
-    """Atomic write, so a stopped build never leaves a half index behind."""
+def _write_index(path: Path, stamp: list[list], trials: list[dict]) -> None:
+    """The index: a line naming its version, the sources' stamp and the digest of the next line, which holds
+    the trials. The digest vouches for every byte, so that an edited or damaged index is rebuilt, never read
+    in part (a trial's scene is decoded only when first used). Written atomically: a stopped build never
+    leaves half an index behind."""
+    body = json.dumps(trials, separators=(",", ":"), allow_nan=False).encode()
+    head = json.dumps({"version": INDEX_VERSION, "stamp": stamp, "sha256": hashlib.sha256(body).hexdigest()})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(payload, separators=(",", ":"), allow_nan=False))
+    tmp.write_bytes(head.encode() + b"\n" + body)
     os.replace(tmp, path)
 
 
