@@ -25,10 +25,13 @@ RESULTS = ("episodes.jsonl", "metrics.json")
 
 
 @pytest.fixture(scope="module")
-def data(alfred_root, cache_dir, pipeline_root, tmp_path_factory) -> list[str]:
-    """Overrides naming the data and a copy of the test run's pool (the pool does not involve the encoder)."""
-    pool = shutil.copy(pipeline_root / "gt.jsonl", tmp_path_factory.mktemp("determinism"))
-    return [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"pool.path={pool}"]
+def data(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
+    """Overrides naming the data and a pool made once (the pool does not involve the encoder)."""
+    pool = tmp_path_factory.mktemp("determinism") / "gt.jsonl"
+    data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"pool.path={pool}"]
+    made = subprocess.run([sys.executable, "-m", "hplan", "pool", *data], capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    return data
 
 
 def hplan_eval(data: list[str], work: Path, limit: int, threads: int = 2, processes: int = 2) -> subprocess.Popen:

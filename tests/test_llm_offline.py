@@ -29,9 +29,11 @@ def encoder(cache_dir):
 
 
 @pytest.fixture(scope="module")
-def pool(base) -> list[PoolSample]:
-    """The default pool (the test run's own, made once)."""
-    return pipeline.pool_samples(compose(base))
+def pool(alfred_root, cache_dir, tmp_path_factory) -> list[PoolSample]:
+    path = tmp_path_factory.mktemp("pool") / "gt.jsonl"
+    cfg = compose([f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"pool.path={path}"])
+    pipeline.make_pool(cfg)
+    return pipeline.pool_samples(cfg)
 
 
 def greedy_rollout(backend: OfflineBackend, episode, examples, cfg, knowledge: PddlArgs) -> bool:
