@@ -7,12 +7,14 @@ import os
 import time
 from pathlib import Path
 
+import pytest
 from conftest import mini_root
 
 from hplan.alfred.dataset import check_split, load_episodes
 from hplan.alfred.rollout import Subgoal
 from hplan.alfred.stats import split_stats, subgoal_length
 from hplan.alfred.vocab import INTERACTIONS
+from hplan.errors import UsageError
 
 
 def test_episode_counts_match_the_split_file(valid_seen, valid_unseen):
@@ -80,6 +82,21 @@ def test_index_is_reused_and_rebuilt_when_a_file_changes(alfred_root, valid_seen
     index.write_bytes(edited)
     assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial.scene == scene
     assert index.read_bytes() != edited
+
+
+def test_an_index_that_cannot_be_written_is_one_clear_error_and_leaves_nothing(alfred_root, valid_seen, tmp_path):
+    root = mini_root(alfred_root, tmp_path / "alfred", [valid_seen[0].trial.task])
+    cache = tmp_path / "cache"
+    load_episodes(root, "splits/oct21.json", "valid_seen", cache)
+    (index,) = cache.iterdir()
+    index.unlink()
+    index.mkdir()  # something in the index's way
+    with pytest.raises(UsageError, match=f"{index}: the data index cannot be written.*move aside what is in"):
+        load_episodes(root, "splits/oct21.json", "valid_seen", cache)
+    assert [p.name for p in cache.iterdir()] == [index.name]  # no temporary copy of the index left behind
+    (tmp_path / "a-file").touch()  # data.cache_dir naming a file
+    with pytest.raises(UsageError, match="the data index cannot be written.*set data.cache_dir to a writable"):
+        load_episodes(root, "splits/oct21.json", "valid_seen", tmp_path / "a-file")
 
 
 def test_check_lists_every_problem_and_goes_on(alfred_root, valid_seen, tmp_path):

@@ -32,6 +32,7 @@ from omegaconf import DictConfig, OmegaConf
 from hplan import __version__
 from hplan.config import PROJECT_ROOT, config_hash
 from hplan.errors import UsageError
+from hplan.files import umask, write_atomic
 from hplan.records import Header, check_version
 
 
@@ -112,30 +113,6 @@ def _shown(value: Any) -> str:
 
 def dumps(record: dict[str, Any]) -> str:
     return json.dumps(record, sort_keys=True, ensure_ascii=False, allow_nan=False)
-
-
-def _umask() -> int:
-    """The process's umask (read by setting it: a file another thread makes meanwhile is private, not open)."""
-    mask = os.umask(0o077)
-    os.umask(mask)
-    return mask
-
-
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Replace `path` with `data` atomically: a crash leaves the old file or the new one, never a mix, and
-    never a stray temporary file. The file is readable as any new file is (0o666 less the umask: 0644 for
-    the usual 022), not mkstemp's owner-only 0600."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-            os.fchmod(f.fileno(), 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_json(path: Path, payload: Any) -> None:
@@ -292,7 +269,7 @@ def run_folder(final: Path, cfg: DictConfig, overwrite: bool = False):
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.tmp"))
-        tmp.chmod(0o777 & ~_umask())  # a run folder as any new folder (0755 for umask 022), not mkdtemp's 0700
+        tmp.chmod(0o777 & ~umask())  # a run folder as any new folder (0755 for umask 022), not mkdtemp's 0700
     except OSError as exc:
         raise UsageError(f"cannot write under {final.parent} ({exc.strerror}): choose a writable runs_dir") from None
     try:

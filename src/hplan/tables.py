@@ -34,10 +34,11 @@ from hplan import results
 from hplan.alfred.pddl import PddlArgs
 from hplan.alfred.stats import PAPER_TABLE4
 from hplan.alfred.vocab import TASK_TYPES
-from hplan.artifacts import read_json, write_atomic
+from hplan.artifacts import read_json
 from hplan.compare import both_completed
 from hplan.errors import UsageError
 from hplan.failures import CATEGORIES
+from hplan.files import write_atomic
 
 SPLITS: tuple[str, ...] = ("valid_seen", "valid_unseen")
 PLANNERS: tuple[str, ...] = ("hindsight", "llm_planner", "open_loop", "oracle")

@@ -24,6 +24,7 @@ from hplan.alfred.rollout import Subgoal, expert_rollout
 from hplan.alfred.vocab import INTERACTIONS, OBJECT_TYPES, TASK_TYPES, type_of_id
 from hplan.config import DataConfig
 from hplan.errors import DataError, HplanError, UsageError
+from hplan.files import write_atomic
 
 INDEX_VERSION = 7  # bump whenever what the index holds (or what a valid trajectory is) changes
 PDDL_KEYS = ("object_target", "parent_target", "toggle_target", "mrecep_target", "object_sliced")
@@ -521,14 +522,18 @@ def load_trials(
 def _write_index(path: Path, stamp: list[list], trials: list[dict]) -> None:
     """The index: a line naming its version, the sources' stamp and the digest of the next line, which holds
     the trials. The digest vouches for every byte, so that an edited or damaged index is rebuilt, never read
-    in part (a trial's scene is decoded only when first used). Written atomically: a stopped build never
-    leaves half an index behind."""
+    in part (a trial's scene is decoded only when first used). Written atomically: a stopped build leaves
+    neither half an index nor a temporary file behind."""
     body = json.dumps(trials, separators=(",", ":"), allow_nan=False).encode()
     head = json.dumps({"version": INDEX_VERSION, "stamp": stamp, "sha256": hashlib.sha256(body).hexdigest()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_bytes(head.encode() + b"\n" + body)
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, head.encode() + b"\n" + body)
+    except OSError as error:
+        raise UsageError(
+            f"{path}: the data index cannot be written ({error.strerror}): move aside what is in its way, or "
+            "set data.cache_dir to a writable folder"
+        ) from None
 
 
 def load_episodes(
