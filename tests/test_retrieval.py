@@ -8,8 +8,10 @@ import gc
 import importlib.util
 import math
 import os
+import sqlite3
 import subprocess
 import sys
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -250,7 +252,8 @@ def test_a_vector_store_serves_every_text_once_computed_without_loading_the_mode
 
 
 def files(folder: Path) -> dict[str, tuple[int, int]]:
-    return {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in folder.iterdir()}
+    """The folder's entries and the folder itself, with their mtimes and sizes."""
+    return {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in [folder, *folder.iterdir()]}
 
 
 def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
@@ -259,13 +262,14 @@ def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
     retrieval.VectorStore.of("m", theirs).put(vectors)
     gc.collect()  # that store's connection closes, as a run's does when it ends: no write-ahead log is left
     assert [p.name for p in theirs.iterdir()] == [retrieval.VectorStore.path_of("m", theirs).name]
+    os.utime(theirs, ns=(0, 0))  # a folder mtime no write could give
     before = files(theirs)
     store = retrieval.VectorStore.of("m", mine)
     store.put({TEXTS[0]: vectors[TEXTS[0]]})
     store.add_from(retrieval.VectorStore.path_of("m", theirs))
     got = store.get(TEXTS)
     assert got.keys() == vectors.keys() and all(np.array_equal(got[t], v) for t, v in vectors.items())
-    assert files(theirs) == before  # no -wal left behind
+    assert files(theirs) == before  # not even a -wal made and removed: the folder was not written
     live = retrieval.VectorStore.of("m", tmp_path / "live")  # open, with a write-ahead log: not even read
     live.put({"another text": vectors[TEXTS[0]]})
     before = files(live.path.parent)
@@ -276,6 +280,16 @@ def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
     damaged.write_bytes(b"not a database" * 100)
     with pytest.raises(UsageError, match=f"{damaged}: not a usable store of encoder vectors"):
         store.add_from(damaged)
+    odd = tmp_path / "odd.sqlite"  # SQLite accepts it, but a vector of 2 bytes is none
+    retrieval.VectorStore(odd).put({"odd": np.zeros(4, dtype=np.float32)})
+    with closing(sqlite3.connect(odd)) as db:
+        db.execute("UPDATE vectors SET vector = x'0000'")
+        db.commit()
+    gc.collect()
+    with pytest.raises(UsageError, match=f"{odd}: not a usable store.*1 of its vectors are not float32"):
+        store.add_from(odd)
+    with pytest.raises(UsageError, match=f"{odd}: not a usable store.*'odd' is not a float32 array"):
+        retrieval.VectorStore(odd).get(["odd"])
     assert store.get(TEXTS).keys() == vectors.keys()  # and this store is still whole and usable
 
 
