@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -181,3 +183,20 @@ def test_ctrl_c_in_a_stage_without_its_own_count_says_how_to_resume(monkeypatch)
     assert result.exit_code == 130, result.output
     assert "stopped by Ctrl-C; what was finished is kept" in result.output
     assert "resume with: hplan relabel pool.seed=3" in result.output
+
+
+def test_ctrl_c_during_the_clis_imports_is_one_line():
+    """A Ctrl-C that lands while `hplan` imports its CLI (here: raised by the import of typer, in a fresh
+    process) ends in one line and exit 130, not in Python's traceback."""
+    code = (
+        "import builtins, sys; real = builtins.__import__\n"
+        "def stopped(name, *a, **k):\n"
+        "    if name == 'typer': raise KeyboardInterrupt\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = stopped\n"
+        "sys.argv = ['hplan', '--help']\n"
+        "from hplan.__main__ import main; main()\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 130, done.stderr
+    assert done.stderr == "error: stopped by Ctrl-C before the command began: nothing was done\n"

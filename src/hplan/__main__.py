@@ -1,5 +1,17 @@
-"""`python -m hplan`: the same command line as `hplan`."""
+"""`hplan` and `python -m hplan`: the CLI. Its imports take about a second; a Ctrl-C during them ends as any
+Ctrl-C does, in one line and exit 130, not in Python's traceback."""
 
-from hplan.cli import app
+import sys
 
-app(prog_name="hplan")
+
+def main() -> None:
+    try:
+        from hplan.cli import app
+    except KeyboardInterrupt:
+        sys.stderr.write("error: stopped by Ctrl-C before the command began: nothing was done\n")
+        sys.exit(130)
+    app(prog_name="hplan")
+
+
+if __name__ == "__main__":
+    main()
