@@ -502,7 +502,14 @@ def load_trials(
     root: Path, split_file: str, split: str, cache_dir: Path, max_file_mb: float = MAX_FILE_MB
 ) -> dict[str, Trial]:
     """Every trial of `split` by task path, from the index when it is still valid."""
-    tasks = sorted({task for task, _ in split_entries(root, split_file, split, max_file_mb)})
+    return _trials(root, split_file, split, split_entries(root, split_file, split, max_file_mb), cache_dir, max_file_mb)
+
+
+def _trials(
+    root: Path, split_file: str, split: str, entries: list[tuple[str, int]], cache_dir: Path, max_file_mb: float
+) -> dict[str, Trial]:
+    """The trials of the split's `entries` (read from the split file once, by the caller)."""
+    tasks = sorted({task for task, _ in entries})
     stamp = _stamp(root, split_file, split, tasks, max_file_mb)
     index = _index_path(cache_dir, root, split)
     try:
@@ -540,9 +547,10 @@ def load_episodes(
     root: Path, split_file: str, split: str, cache_dir: Path, max_file_mb: float = MAX_FILE_MB
 ) -> list[Episode]:
     """The episodes of `split` in the split file's order."""
-    trials = load_trials(root, split_file, split, cache_dir, max_file_mb)
+    entries = split_entries(root, split_file, split, max_file_mb)
+    trials = _trials(root, split_file, split, entries, cache_dir, max_file_mb)
     episodes = []
-    for task, repeat_idx in split_entries(root, split_file, split, max_file_mb):
+    for task, repeat_idx in entries:
         trial = trials[task]
         if repeat_idx >= len(trial.annotations):
             raise _repeat_error(root, split, task, repeat_idx, trial)
