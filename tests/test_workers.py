@@ -125,15 +125,17 @@ def test_a_forked_process_opens_a_connection_of_its_own(tmp_path):
 
 
 SECOND_CTRL_C = """
-import os, signal, sys, time
+import os, re, signal, sys, time
 from pathlib import Path
 from hplan.stages.workers import ordered
 
-stopping = Path(sys.argv[1])
+def run_ignores_ctrl_c():
+    status = Path(f"/proc/{os.getppid()}/status").read_text()
+    return int(re.search(r"SigIgn:\\s*(\\w+)", status).group(1), 16) >> (signal.SIGINT - 1) & 1
 
 def work(i):
-    if i == 1:  # Ctrl-C, again and again, while the run waits for this item in its shutdown
-        while not stopping.exists():
+    if i == 1:  # Ctrl-C, again and again, once the run waits for this item in its shutdown
+        while not run_ignores_ctrl_c():  # the shutdown has begun (without the fix: never, and the test times out)
             time.sleep(0.01)
         for _ in range(20):
             os.kill(os.getppid(), signal.SIGINT)
@@ -143,16 +145,15 @@ def work(i):
 try:
     with ordered(work, [0, 1, 2, 3], 2) as done:
         for _ in done:
-            stopping.touch()
             raise KeyboardInterrupt  # the first Ctrl-C
 except KeyboardInterrupt:
     print("stopped")
 """
 
 
-def test_a_second_ctrl_c_does_not_strand_the_workers(tmp_path):
+def test_a_second_ctrl_c_does_not_strand_the_workers():
     """The run waits for the items in flight; Ctrl-C pressed again meanwhile must not cut that wait short, or
     the workers are never told to stop and the run hangs at its exit."""
-    done = subprocess.run([sys.executable, "-c", SECOND_CTRL_C, str(tmp_path / "stopping")], capture_output=True,
-                          text=True, timeout=120, preexec_fn=hears_ctrl_c)  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", SECOND_CTRL_C], capture_output=True, text=True, timeout=120,
+                          preexec_fn=hears_ctrl_c)  # fmt: skip
     assert done.returncode == 0 and done.stdout == "stopped\n", done.stderr
