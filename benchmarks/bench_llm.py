@@ -2,6 +2,8 @@
 
 - 64 prompts through LiteLLMBackend to the loopback server at 1.0 s latency, concurrency 16 vs 1
   [ratio >= 10x];
+- 300 prompts one after the other to the loopback server at no latency: the wall time a call costs on top of
+  the model (litellm's work and the server's), which every test and benchmark over HTTP pays per call;
 - encoding the 140-sample pool + the 1,641 valid_seen and valid_unseen task descriptions with the packaged
   encoder, cold (fresh cache dir: unpack the model, load it, encode) [<= 60 s] and warm (embeddings cached)
   [<= 2 s], each in a fresh process;
@@ -96,6 +98,13 @@ def bench_concurrency() -> None:
     )
 
 
+def bench_call_overhead() -> None:
+    with LoopbackServer(fallback="1. go to the fridge") as srv:
+        asyncio.run(timed_batch(srv.base_url, 1, 4))  # warm-up
+        serial = asyncio.run(timed_batch(srv.base_url, 1, 300))
+    print(f"300 prompts one after the other at no latency: {serial / 300 * 1000:.1f} ms a call")
+
+
 def run(code: str, *args: str) -> dict:
     done = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True)
     if done.returncode:
@@ -125,5 +134,6 @@ def bench_offline(index_dir: str) -> None:
 if __name__ == "__main__":
     with tempfile.TemporaryDirectory() as index_dir:
         bench_concurrency()
+        bench_call_overhead()
         bench_encoder(index_dir)
         bench_offline(index_dir)

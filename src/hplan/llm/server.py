@@ -245,6 +245,7 @@ def _handler_for(server: LoopbackServer) -> type[BaseHTTPRequestHandler]:
 
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
+        disable_nagle_algorithm = True
 
         def do_GET(self) -> None:  # http.server's naming
             if self.path.rstrip("/") != "/v1/models":
