@@ -370,3 +370,13 @@ def test_cli_refuses_an_empty_cache_and_leaves_it_empty(tmp_path):
     done = _serve("--cache", str(empty), "--fallback", "ok")
     assert done.returncode == 2 and "not a recorded response cache" in done.stderr
     assert empty.stat().st_size == 0 and sorted(tmp_path.iterdir()) == [empty]
+
+
+def test_the_llm_configs_retry_fields_reach_the_backend():
+    from hplan.config import compose
+
+    overrides = ["llm.timeout_s=7", "llm.max_retries=2", "llm.backoff_s=0.25", "llm.concurrency=3"]
+    cfg = compose(["llm=openai_compatible", *overrides, "llm.price_in_per_mtok=1", "llm.price_out_per_mtok=2"])
+    llm = LiteLLMBackend.from_config(cfg.llm, None, lambda: None)
+    assert (llm.timeout_s, llm.max_retries, llm.backoff_s, llm.concurrency) == (7.0, 2, 0.25, 3)
+    assert llm.prices == (1.0, 2.0)

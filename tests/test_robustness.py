@@ -119,6 +119,7 @@ def test_a_100_episode_eval_survives_injected_faults(cli_pipeline, recorded, tmp
             runs,
             "planner=llm_planner",
             "llm.max_retries=3",
+            "llm.backoff_s=0.05",  # what is checked is what the faults leave, not how long a retry waits
             "llm.timeout_s=1",
             "llm.concurrency=16",
             "eval.concurrency=16",

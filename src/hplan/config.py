@@ -70,6 +70,7 @@ class LLMConfig:
     api_base: str | None = None
     timeout_s: float = 60.0
     max_retries: int = 6
+    backoff_s: float = 1.0  # the first retry's wait (doubling each time, jittered) when the server names none
     concurrency: int = 8
     max_cost_usd: float | None = None
     # USD per million prompt / completion tokens, for a model litellm has no price for (both or neither)
@@ -264,6 +265,7 @@ RANGES: dict[str, Range] = {
     "executor.seed": NON_NEGATIVE,
     "llm.timeout_s": POSITIVE,
     "llm.max_retries": NON_NEGATIVE,
+    "llm.backoff_s": NON_NEGATIVE,
     "llm.concurrency": AT_LEAST_ONE,
     "llm.max_cost_usd": NON_NEGATIVE,
     "llm.price_in_per_mtok": NON_NEGATIVE,

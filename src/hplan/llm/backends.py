@@ -280,6 +280,7 @@ class LiteLLMBackend(Backend):
             api_base=llm.api_base,
             timeout_s=llm.timeout_s,
             max_retries=llm.max_retries,
+            backoff_s=llm.backoff_s,
             concurrency=llm.concurrency,
             max_cost_usd=llm.max_cost_usd,
             cache=cache,

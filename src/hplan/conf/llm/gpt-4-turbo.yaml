@@ -7,6 +7,7 @@ model: gpt-4-turbo
 api_base: null
 timeout_s: 60.0
 max_retries: 6
+backoff_s: 1.0            # seconds before the first retry (doubling, jittered) when the server names no Retry-After
 concurrency: 8
 max_cost_usd: 50.0          # the run stops cleanly once this much is spent; a rerun resumes from the cache
 price_in_per_mtok: null     # null: litellm's price table; USD per million tokens to price it yourself

@@ -8,6 +8,7 @@ model: offline
 api_base: null
 timeout_s: 30.0
 max_retries: 0
+backoff_s: 1.0            # seconds before the first retry (doubling, jittered) when the server names no Retry-After
 concurrency: 1
 max_cost_usd: null
 price_in_per_mtok: null

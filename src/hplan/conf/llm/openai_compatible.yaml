@@ -8,6 +8,7 @@ model: openai/my-model
 api_base: http://127.0.0.1:8000/v1
 timeout_s: 120.0
 max_retries: 6
+backoff_s: 1.0            # seconds before the first retry (doubling, jittered) when the server names no Retry-After
 concurrency: 8
 max_cost_usd: null          # needs the prices below (litellm has none for a custom model)
 price_in_per_mtok: null     # USD per million prompt tokens (e.g. 0.2); with both set, a budget works
