@@ -1,5 +1,6 @@
 """Whole-split replays: the expert's own instances succeed everywhere with no failed sub-goal, and its
-type-level sub-goals (what a planner can say; the executor picks the instance) reach at least 98 %."""
+type-level sub-goals (what a planner can say; the executor picks the instance) reach at least 98 % of the
+split's episodes."""
 
 from __future__ import annotations
 
@@ -19,9 +20,13 @@ def test_expert_replay_is_perfect_and_the_type_level_ceiling_is_at_least_98_perc
     root = Path(cfg.data.root)
     episodes = load_episodes(root, cfg.data.split_file, split, Path(cfg.data.cache_dir))
     env = environment(cfg)
-    expert, typed = [], []
-    for e in episodes:  # both plans episode by episode, so that each trial's world is built once
-        expert.append(replay_episode(e, env, "expert"))
-        typed.append(replay_episode(e, env, "expert-types"))
+    # A trial's repeats differ in their language alone, which no replay reads: each trial is replayed once (both
+    # plans with its first episode, so that its world is built once) and counts for each of its episodes, as a
+    # replay of every episode would (19,897 train episodes, 6,224 trials). test_cli replays every valid episode.
+    replays: dict[str, tuple[dict, dict]] = {}
+    for e in episodes:
+        if e.trial.task not in replays:
+            replays[e.trial.task] = (replay_episode(e, env, "expert"), replay_episode(e, env, "expert-types"))
+    expert, typed = ([replays[e.trial.task][i] for e in episodes] for i in (0, 1))
     assert all(r["goal"]["success"] for r in expert) and failure_causes(expert) == {}
     assert summarize([score(r) for r in typed])["overall"]["SR"] >= 0.98
