@@ -28,9 +28,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.slurm]
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 # 10 episodes a shard: once shard 0 has its first record the server holds every request, so the job is
-# cancelled with ~9 episodes to go (a cancelled job runs on for a few seconds until SIGKILL)
+# cancelled with ~9 episodes to go (a cancelled job runs on for a few seconds until SIGKILL). The planner is
+# the LLM-Planner baseline: what is tested is the launcher, the shards and the shared cache, and its ~7 calls
+# an episode (the hindsight planner's ~90) keep the jobs' litellm work small
 SPLIT, LIMIT, SHARDS = "valid_unseen", 20, 2
-LATENCY_S = 0.02  # per LLM call: an episode of ~60 calls takes over a second, whatever the machine's speed
+LATENCY_S = 0.02  # per LLM call: an episode takes 0.14 s or more whatever the machine's speed (polls: 10 ms)
 EVENT_S = 900  # the bound on any one wait below: a failure past it, never a pause
 
 
@@ -95,7 +97,7 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
     cluster, alfred_root, cache_dir, tmp_path
 ):
     data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
-            f"pool.path={tmp_path / 'gt.jsonl'}", "planner=no_hindsight"]  # fmt: skip
+            f"pool.path={tmp_path / 'gt.jsonl'}", "planner=llm_planner"]  # fmt: skip
     made = _hplan(cluster, tmp_path, "pool", *data)
     assert made.returncode == 0, made.stderr
     # the offline answers, recorded once, then served over HTTP by a server the test can hold: the kill below
