@@ -122,14 +122,20 @@ def _pipeline(alfred_root: Path, cache_dir: Path, root: Path) -> list[str]:
 @pytest.fixture(scope="session")
 def pipeline_root(alfred_root: Path, cache_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The pool, collection and hindsight pool, made once for the whole test run with `hplan pool`, `collect`
-    and `relabel` as a user types them. Read-only: the fixtures below give each session a copy of its own."""
+    and `relabel` as a user types them, then an eval of the first 60 valid_unseen episodes: its vectors (their
+    texts, the hindsight pool's) are then in the shared encoder cache, and the tests that run such evals as a
+    user does, each a fresh process, do not each load the encoder for them. Read-only: the fixtures below give
+    each session a copy of its own."""
     from typer.testing import CliRunner
 
     from hplan.cli import app
 
     def build(root: Path) -> None:
-        for command in ("pool", "collect", "relabel"):
-            result = CliRunner().invoke(app, [command, *_pipeline(alfred_root, cache_dir, root)])
+        overrides = _pipeline(alfred_root, cache_dir, root)
+        runs = root / "runs"  # the eval's answers in a response cache of their own: the copies below leave it
+        evals = ["eval", "--limit", "60", f"runs_dir={runs}", f"llm.cache_path={runs / 'llm.sqlite'}"]
+        for command in (["pool"], ["collect"], ["relabel"], evals):
+            result = CliRunner().invoke(app, [*command, *overrides])
             assert result.exit_code == 0, result.output
 
     return built_once(tmp_path_factory, "pipeline", build)
@@ -140,7 +146,7 @@ def _own_copy(alfred_root: Path, cache_dir: Path, root: Path, dest: Path) -> lis
     own, since a stage run on them (a refused config, an estimate completing the pool) takes their writer's lock,
     and another worker's run would then be refused. The response cache is copied with SQLite's backup, whole even
     while the builder's connection still holds answers in its write-ahead log."""
-    shutil.copytree(root, dest, ignore=shutil.ignore_patterns("llm.sqlite*", ".*"))
+    shutil.copytree(root, dest, ignore=shutil.ignore_patterns("llm.sqlite*", ".*", "runs"))
     with closing(sqlite3.connect(root / "llm.sqlite")) as src, closing(sqlite3.connect(dest / "llm.sqlite")) as dst:
         src.backup(dst)
     return _pipeline(alfred_root, cache_dir, dest)
