@@ -15,7 +15,7 @@ import os
 import re
 import stat
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -415,7 +415,10 @@ def _trial_from_json(data: dict, split: str, task: str) -> Trial:
         annotations=annotations,
         expert=tuple(expert),
         low_len=len(plan["low_actions"]),
-        scene_json=json.dumps(asdict(spec), separators=(",", ":"), allow_nan=False),
+        # its fields hold no dataclass (tuples and named tuples are JSON arrays): asdict's deep copy is not needed
+        scene_json=json.dumps(
+            {f.name: getattr(spec, f.name) for f in fields(spec)}, separators=(",", ":"), allow_nan=False
+        ),
     )
 
 
