@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import pytest
@@ -82,6 +83,31 @@ def test_index_is_reused_and_rebuilt_when_a_file_changes(alfred_root, valid_seen
     index.write_bytes(edited)
     assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial.scene == scene
     assert index.read_bytes() != edited
+
+
+def test_a_split_loaded_again_is_taken_from_the_process_until_its_index_or_sources_change(
+    alfred_root, valid_seen, tmp_path, monkeypatch
+):
+    from hplan.alfred import dataset
+
+    root = mini_root(alfred_root, tmp_path / "alfred", [valid_seen[0].trial.task])
+    cache = tmp_path / "cache"
+    first = load_episodes(root, "splits/oct21.json", "valid_seen", cache)
+    (index,) = cache.iterdir()
+    read, original = [], dataset.read_data_file
+    monkeypatch.setattr(dataset, "read_data_file", lambda path, *rest: read.append(path) or original(path, *rest))
+    assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial is first[0].trial
+    assert index not in read  # the split file is read again, the index not
+    later = index.stat().st_mtime_ns + 10**9
+    os.utime(index, ns=(later, later))  # another process wrote it again
+    again = load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial
+    assert index in read and again is not first[0].trial
+    assert [getattr(again, f.name) for f in fields(again)] == [getattr(first[0].trial, f.name) for f in fields(again)]
+    traj = root / "json_2.1.0" / "valid_seen" / first[0].trial.task / "traj_data.json"
+    data = json.loads(traj.read_text())
+    data["turk_annotations"]["anns"][0]["task_desc"] = "a changed description"
+    traj.write_text(json.dumps(data))
+    assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].task_desc == "a changed description"
 
 
 def test_an_index_that_cannot_be_written_is_one_clear_error_and_leaves_nothing(alfred_root, valid_seen, tmp_path):

@@ -508,6 +508,12 @@ def load_trials(
     return _trials(root, split_file, split, split_entries(root, split_file, split, max_file_mb), cache_dir, max_file_mb)
 
 
+# The trials this process last read or built, by index file: a command that loads a split again (an estimate's
+# pool, collect and relabel stages each load train) takes them as they are while the sources' stamp and the index
+# file are unchanged. A trial is frozen, and its scene is then decoded once.
+_loaded: dict[Path, tuple[tuple, dict[str, Trial]]] = {}
+
+
 def _trials(
     root: Path, split_file: str, split: str, entries: list[tuple[str, int]], cache_dir: Path, max_file_mb: float
 ) -> dict[str, Trial]:
@@ -515,6 +521,27 @@ def _trials(
     tasks = sorted({task for task, _ in entries})
     stamp = _stamp(root, split_file, split, tasks, max_file_mb)
     index = _index_path(cache_dir, root, split)
+    seen = _loaded.get(index.absolute())
+    if seen is not None and seen[0] == (stamp, _file_id(index)):
+        return dict(seen[1])
+    trials = _read_or_build(index, stamp, root, split, tasks, max_file_mb)
+    _loaded[index.absolute()] = ((stamp, _file_id(index)), trials)
+    return dict(trials)
+
+
+def _file_id(path: Path) -> tuple[int, ...] | None:
+    """Which file is at `path`, as it is now (None: none)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+def _read_or_build(
+    index: Path, stamp: list[list], root: Path, split: str, tasks: list[str], max_file_mb: float
+) -> dict[str, Trial]:
+    """The trials from the index when it vouches for `stamp`, else parsed from their files (and indexed)."""
     try:
         # the index holds less than its sources: that bounds what a damaged or swapped one may make us read
         cap = sum(size for _, size, _ in stamp) / 2**20
