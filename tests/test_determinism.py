@@ -34,10 +34,13 @@ def data(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
     return data
 
 
-def hplan_eval(data: list[str], work: Path, limit: int, threads: int = 2, processes: int = 2) -> subprocess.Popen:
+def hplan_eval(
+    data: list[str], work: Path, limit: int, threads: int = 2, processes: int = 2, yielding: bool = False
+) -> subprocess.Popen:
     """The eval in its own process (its episodes over `processes` worker processes), with its own LLM and
     encoder caches under `work` (fresh on first use). The commit stamp is pinned: others may commit while the
-    test runs, and it is provenance, not a result."""
+    test runs, and it is provenance, not a result. A `yielding` run (and its workers) runs at the lowest CPU
+    priority: the test watching it then sees each of its records as it comes, on a loaded machine too."""
     command = [
         *(sys.executable, "-m", "hplan", "eval", "--split", SPLIT, "--limit", str(limit), *data),
         *("planner=no_hindsight", "eval.concurrency=2", f"eval.processes={processes}"),
@@ -45,7 +48,10 @@ def hplan_eval(data: list[str], work: Path, limit: int, threads: int = 2, proces
         *(f"llm.cache_path={work}/llm.sqlite", f"encoder.cache_dir={work}/encoders"),
     ]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "GIT_DIR": os.devnull}
-    return subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        preexec_fn=(lambda: os.nice(19)) if yielding else None,
+    )  # fmt: skip
 
 
 def finish(proc: subprocess.Popen) -> None:
@@ -93,12 +99,12 @@ def test_results_do_not_depend_on_resumes_kills_threads_or_processes(data, tmp_p
     assert shorter == whole["episodes.jsonl"].splitlines()[1:4], "the first 3 episodes, as the longer run has them"
 
     killed = tmp_path / "killed"
-    for k in (1, 5):  # killed once k records are on disk: the next episodes are mid-way, their answers cached
-        proc = hplan_eval(data, killed, LIMIT)
-        while records(killed) < k:
+    # killed once k records are on disk and its workers run: the next episodes are mid-way, their answers cached
+    for k in (1, 5):
+        proc = hplan_eval(data, killed, LIMIT, yielding=True)
+        while records(killed) < k or not (left := worker_pids(proc.pid)):
             assert proc.poll() is None, f"the eval ended before its record {k}: {proc.communicate()[1]}"
             time.sleep(0.02)
-        left = worker_pids(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         assert records(killed) < LIMIT
