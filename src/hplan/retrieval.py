@@ -33,7 +33,7 @@ import tempfile
 import threading
 import zipfile
 from collections.abc import Hashable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -224,24 +224,20 @@ class VectorStore:
         killed) may change under such a reader: it is left alone, and nothing is taken."""
         if path.with_name(path.name + "-wal").exists():
             return
-        source = sqlite3.connect(f"{path.resolve().as_uri()}?immutable=1", uri=True)
-        try:
-            (bad,) = source.execute(
-                "SELECT count(*) FROM vectors WHERE typeof(vector) != 'blob' OR length(vector) % 4 != 0"
-            ).fetchone()
+        with closing(sqlite3.connect(f"{path.resolve().as_uri()}?immutable=1", uri=True)) as source:
+            try:
+                (bad,) = source.execute(
+                    "SELECT count(*) FROM vectors WHERE typeof(vector) != 'blob' OR length(vector) % 4 != 0"
+                ).fetchone()
+                rows = source.execute("SELECT text, vector FROM vectors")
+            except sqlite3.DatabaseError as error:
+                raise _unusable(path, error) from None
             if bad:
-                raise sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays")
-            rows = source.execute("SELECT text, vector FROM vectors")
-        except sqlite3.DatabaseError as error:
-            source.close()
-            raise _unusable(path, error) from None
-        try:
+                raise _unusable(path, sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays"))
             with self._guard():
                 self._db.execute("BEGIN IMMEDIATE")
                 self._db.executemany("INSERT OR IGNORE INTO vectors VALUES (?, ?)", rows)
                 self._db.execute("COMMIT")
-        finally:
-            source.close()
 
     def get(self, texts: Sequence[str]) -> dict[str, np.ndarray]:
         """The stored vectors of those of `texts` the store holds."""

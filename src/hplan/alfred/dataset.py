@@ -521,11 +521,12 @@ def _trials(
     tasks = sorted({task for task, _ in entries})
     stamp = _stamp(root, split_file, split, tasks, max_file_mb)
     index = _index_path(cache_dir, root, split)
-    seen = _loaded.get(index.absolute())
+    key = index.absolute()  # the same file whatever the working directory when it is looked up again
+    seen = _loaded.get(key)
     if seen is not None and seen[0] == (stamp, _file_id(index)):
         return dict(seen[1])
     trials = _read_or_build(index, stamp, root, split, tasks, max_file_mb)
-    _loaded[index.absolute()] = ((stamp, _file_id(index)), trials)
+    _loaded[key] = ((stamp, _file_id(index)), trials)
     return dict(trials)
 
 
