@@ -109,8 +109,9 @@ def test_low_inst_llm_planner_shows_step_by_step_instructions(base, prompts):
 
 
 def test_concurrent_beam_levels_give_the_records_of_a_sequential_search(base, tmp_path):
-    """The offline answers served over HTTP with latency: one call at a time (a sequential search) and
-    many at once give the same records, and both the offline run's plans."""
+    """The offline answers served over HTTP: one call at a time (a sequential search) and up to 8 at once,
+    each answer 20 ms late so that many are in flight together, give the same records, and both the offline
+    run's plans."""
     from hplan.llm.cache import ResponseCache
     from hplan.llm.server import Faults, LoopbackServer
     from hplan.planner.offline import VERSION
@@ -120,14 +121,14 @@ def test_concurrent_beam_levels_give_the_records_of_a_sequential_search(base, tm
     pipeline.evaluate(offline, "valid_seen")
     answers = ResponseCache(tmp_path / "offline.sqlite").answers()
     runs = {}
-    with LoopbackServer(answers=answers, faults=Faults(latency_s=0.02)) as server:
-        for concurrency in (1, 8):
+    for concurrency, latency_s in ((1, 0.0), (8, 0.02)):
+        with LoopbackServer(answers=answers, faults=Faults(latency_s=latency_s)) as server:
             cfg = compose([*common, "llm=openai_compatible", f"llm.api_base={server.base_url}",
                            f"llm.model=openai/offline-v{VERSION}", f"llm.concurrency={concurrency}",
                            f"llm.cache_path={tmp_path / f'http-{concurrency}.sqlite'}",
                            f"planner.name=http-{concurrency}"])  # fmt: skip
             pipeline.evaluate(cfg, "valid_seen")
-            runs[concurrency] = records(pipeline.eval_dir(cfg, "valid_seen") / "episodes.jsonl")
+        runs[concurrency] = records(pipeline.eval_dir(cfg, "valid_seen") / "episodes.jsonl")
     assert [{**r, "planner": ""} for r in runs[1]] == [{**r, "planner": ""} for r in runs[8]]
     plans = [
         (r["planning"], r["executed"], r["goal"])

@@ -90,7 +90,10 @@ class LoopbackServer:
         except OSError as error:
             raise UsageError(f"cannot listen on 127.0.0.1:{port} ({error}); pick another port, or 0") from None
         self._httpd.daemon_threads = True
-        self._thread = threading.Thread(target=self._httpd.serve_forever, name="llm-loopback", daemon=True)
+        # serve_forever checks for shutdown every poll_interval (0.5 s by default): stop() would wait that long
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever, kwargs={"poll_interval": 0.02}, name="llm-loopback", daemon=True
+        )
 
     @property
     def base_url(self) -> str:
