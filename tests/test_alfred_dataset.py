@@ -85,7 +85,7 @@ def test_index_is_reused_and_rebuilt_when_a_file_changes(alfred_root, valid_seen
     assert index.read_bytes() != edited
 
 
-def test_a_split_loaded_again_is_taken_from_the_process_until_its_index_or_sources_change(
+def test_a_split_loaded_again_is_taken_from_the_process_until_its_split_file_index_or_sources_change(
     alfred_root, valid_seen, tmp_path, monkeypatch
 ):
     from hplan.alfred import dataset
@@ -97,7 +97,7 @@ def test_a_split_loaded_again_is_taken_from_the_process_until_its_index_or_sourc
     read, original = [], dataset.read_data_file
     monkeypatch.setattr(dataset, "read_data_file", lambda path, *rest: read.append(path) or original(path, *rest))
     assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial is first[0].trial
-    assert index not in read  # the split file is read again, the index not
+    assert read == []  # neither the split file nor the index is read again
     later = index.stat().st_mtime_ns + 10**9
     os.utime(index, ns=(later, later))  # another process wrote it again
     again = load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].trial
@@ -108,6 +108,11 @@ def test_a_split_loaded_again_is_taken_from_the_process_until_its_index_or_sourc
     data["turk_annotations"]["anns"][0]["task_desc"] = "a changed description"
     traj.write_text(json.dumps(data))
     assert load_episodes(root, "splits/oct21.json", "valid_seen", cache)[0].task_desc == "a changed description"
+    split = root / "splits" / "oct21.json"
+    entries = json.loads(split.read_text())
+    entries["valid_seen"].append(entries["valid_seen"][0])
+    split.write_text(json.dumps(entries))
+    assert len(load_episodes(root, "splits/oct21.json", "valid_seen", cache)) == 2
 
 
 def test_an_index_that_cannot_be_written_is_one_clear_error_and_leaves_nothing(alfred_root, valid_seen, tmp_path):

@@ -196,8 +196,17 @@ def read_split_file(root: Path, split_file: str, max_file_mb: float = MAX_FILE_M
     return splits
 
 
+# The entries this process last read, by split file and split: a run asks for them again and again (every load,
+# every run folder's name), and train's split file is 1.5 MB of JSON; they are reused while the file is unchanged.
+_entries: dict[tuple[Path, str], tuple[tuple, list[tuple[str, int]]]] = {}
+
+
 def split_entries(root: Path, split_file: str, split: str, max_file_mb: float = MAX_FILE_MB) -> list[tuple[str, int]]:
     """(task, repeat_idx) pairs of `split`, in the split file's order."""
+    key, now = ((root / split_file).absolute(), split), (_file_id(root / split_file), max_file_mb)
+    seen = _entries.get(key)
+    if seen is not None and seen[0] == now and now[0] is not None:
+        return list(seen[1])
     splits = read_split_file(root, split_file, max_file_mb)
     if split not in splits:
         known = ", ".join(sorted(splits))
@@ -213,7 +222,8 @@ def split_entries(root: Path, split_file: str, split: str, max_file_mb: float = 
                 SPLIT_FIX,
             )
         entries.append((e["task"], e["repeat_idx"]))
-    return entries
+    _entries[key] = (now, entries)
+    return list(entries)
 
 
 def _is_index(value: object) -> bool:
@@ -221,7 +231,7 @@ def _is_index(value: object) -> bool:
 
 
 def trial_path(root: Path, split: str, task: str) -> Path:
-    return root / "json_2.1.0" / split / task / "traj_data.json"
+    return root.joinpath("json_2.1.0", split, task, "traj_data.json")  # one join: a split's stamp makes thousands
 
 
 # --- one trajectory file --------------------------------------------------------------------------
