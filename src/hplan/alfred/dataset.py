@@ -15,7 +15,7 @@ import os
 import re
 import stat
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -425,10 +425,8 @@ def _trial_from_json(data: dict, split: str, task: str) -> Trial:
         annotations=annotations,
         expert=tuple(expert),
         low_len=len(plan["low_actions"]),
-        # its fields hold no dataclass (tuples and named tuples are JSON arrays): asdict's deep copy is not needed
-        scene_json=json.dumps(
-            {f.name: getattr(spec, f.name) for f in fields(spec)}, separators=(",", ":"), allow_nan=False
-        ),
+        # its fields hold no dataclass (tuples and named tuples are JSON arrays)
+        scene_json=json.dumps(_shallow(spec), separators=(",", ":"), allow_nan=False),
     )
 
 
@@ -498,6 +496,18 @@ def _scene_from_index(s: dict) -> SceneSpec:
     )
 
 
+def _shallow(obj: Any) -> dict[str, Any]:
+    """A dataclass's fields by name, as they are: what asdict gives for one holding no dataclass, without its
+    deep copy (a fifth of a cold build when it was applied to every trial)."""
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+def _trial_to_index(t: Trial) -> dict[str, Any]:
+    """What the index keeps of a trial (`_trial_from_index` reads it back): its sub-goals are its only
+    dataclasses."""
+    return {**_shallow(t), "expert": [_shallow(g) for g in t.expert]}
+
+
 def _trial_from_index(d: dict) -> Trial:
     return Trial(
         split=d["split"],
@@ -563,7 +573,7 @@ def _read_or_build(
     except (HplanError, ValueError, AttributeError, KeyError, TypeError):
         pass  # absent, stale or corrupt: rebuild it below
     trials = {t: parse_trial(trial_path(root, split, t), split, t, max_file_mb) for t in tasks}
-    _write_index(index, stamp, [asdict(t) for t in trials.values()])
+    _write_index(index, stamp, [_trial_to_index(t) for t in trials.values()])
     return trials
 
 
