@@ -111,11 +111,13 @@ def mini_root(alfred_root: Path, dest: Path, tasks: list[str], split: str = "val
 
 def _pipeline(alfred_root: Path, cache_dir: Path, root: Path) -> list[str]:
     """Overrides naming a pool, a collection on 14 pool tasks (two of each type) and their hindsight pool
-    under `root`, with the data and encoder caches."""
+    under `root`, with the data and encoder caches. The stages run in one process: beside the other xdist
+    workers, forked workers would only contend for the cores, each loading the encoder for the texts it meets
+    (the tests of the worker processes name eval.processes)."""
     return [
         f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
         f"pool.path={root / 'gt.jsonl'}", f"relabel.path={root / 'hind.jsonl'}", f"collect.dir={root / 'collect'}",
-        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14",
+        f"llm.cache_path={root / 'llm.sqlite'}", "collect.limit=14", "eval.processes=1",
     ]  # fmt: skip
 
 
