@@ -25,7 +25,8 @@ from hplan.stages import pipeline
 
 @pytest.fixture(scope="module")
 def encoder(cache_dir):
-    return load_encoder(cache_dir=cache_dir / "encoders")
+    """The encoder as the stages build it: its vectors in the shared store, each text computed once a run."""
+    return load_encoder(cache_dir=cache_dir / "encoders", store=True)
 
 
 @pytest.fixture(scope="module")
