@@ -93,18 +93,18 @@ def _jobs(env: dict[str, str]) -> list[str]:
     ).stdout.split()
 
 
-def _tasks(env: dict[str, str], job: str) -> list[str]:
-    """The pids of `job`'s processes on the node (none once they are dead, though SLURM may still be ending
-    the job: a cancelled step's slurmstepd retries its exit message for seconds)."""
-    number = subprocess.run(
-        ["squeue", "-h", "-r", "-j", job, "-o", "%A"], env=env, capture_output=True, text=True
-    ).stdout.split()
-    if not number:
-        return []
+def _tasks(env: dict[str, str], job: str) -> list[str] | None:
+    """The pids of `job`'s processes on the node: none once they are dead, though SLURM may still be ending
+    the job (a cancelled step's slurmstepd retries its exit message for seconds); None when SLURM could not
+    say (a busy daemon), to be asked again."""
+    queued = subprocess.run(["squeue", "-h", "-r", "-j", job, "-o", "%A"], env=env, capture_output=True, text=True)
+    if queued.returncode != 0:
+        return [] if "Invalid job id" in queued.stderr else None  # an ended job SLURM no longer remembers
+    if not (number := queued.stdout.split()):
+        return []  # the job has left the queue
     listed = subprocess.run(["scontrol", "listpids", number[0]], env=env, capture_output=True, text=True)
-    if listed.returncode != 0:  # the node holds nothing of the job any more
-        assert "does not exist" in listed.stderr, listed.stderr
-        return []
+    if listed.returncode != 0:
+        return [] if "does not exist" in listed.stderr else None  # the node holds nothing of the job any more
     return [line.split()[0] for line in listed.stdout.splitlines()[1:] if line.strip()]
 
 
@@ -160,7 +160,7 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str],
             server.hold()  # both jobs wait on their next answer: shard 0 stops part way
             job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
             subprocess.run(["scancel", job], env=cluster, check=True)
-            _wait(f"end of the cancelled job {job}'s processes", lambda: not _tasks(cluster, job))
+            _wait(f"end of the cancelled job {job}'s processes", lambda: _tasks(cluster, job) == [])
             server.gate.set()  # shard 1 goes on to its end
             _wait("end of shard 1's job", lambda: not _jobs(cluster))
             # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits on
