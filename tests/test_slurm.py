@@ -99,7 +99,7 @@ def _tasks(env: dict[str, str], job: str) -> list[str] | None:
     say (a busy daemon), to be asked again."""
     queued = subprocess.run(["squeue", "-h", "-r", "-j", job, "-o", "%A"], env=env, capture_output=True, text=True)
     if queued.returncode != 0:
-        return [] if "Invalid job id" in queued.stderr else None  # an ended job SLURM no longer remembers
+        return None
     if not (number := queued.stdout.split()):
         return []  # the job has left the queue
     listed = subprocess.run(["scontrol", "listpids", number[0]], env=env, capture_output=True, text=True)

@@ -197,13 +197,14 @@ def read_split_file(root: Path, split_file: str, max_file_mb: float = MAX_FILE_M
 
 
 # The entries this process last read, by split file and split: a run asks for them again and again (every load,
-# every run folder's name), and train's split file is 1.5 MB of JSON; they are reused while the file is unchanged.
+# every run folder's name), and ALFRED's split file is 2.7 MB of JSON; they are reused while the file is unchanged.
 _entries: dict[tuple[Path, str], tuple[tuple, list[tuple[str, int]]]] = {}
 
 
 def split_entries(root: Path, split_file: str, split: str, max_file_mb: float = MAX_FILE_MB) -> list[tuple[str, int]]:
     """(task, repeat_idx) pairs of `split`, in the split file's order."""
-    key, now = ((root / split_file).absolute(), split), (_file_id(root / split_file), max_file_mb)
+    path = root / split_file
+    key, now = (path.absolute(), split), (_file_id(path), max_file_mb)
     seen = _entries.get(key)
     if seen is not None and seen[0] == now and now[0] is not None:
         return list(seen[1])
@@ -498,7 +499,7 @@ def _scene_from_index(s: dict) -> SceneSpec:
 
 def _shallow(obj: Any) -> dict[str, Any]:
     """A dataclass's fields by name, as they are: what asdict gives for one holding no dataclass, without its
-    deep copy (a fifth of a cold build when it was applied to every trial)."""
+    deep copy of every value."""
     return {f.name: getattr(obj, f.name) for f in fields(obj)}
 
 
