@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import IO, Any
 
 import pytest
 from conftest import GatedServer, hears_ctrl_c
@@ -70,6 +71,13 @@ def _hplan(env: dict[str, str], cwd: Path, *args: str) -> subprocess.CompletedPr
     """`hplan ARGS` as a user types it, in `cwd`."""
     return subprocess.run(
         [sys.executable, "-m", "hplan", *args], env=env, cwd=cwd, capture_output=True, text=True, timeout=EVENT_S
+    )
+
+
+def _start(env: dict[str, str], cwd: Path, log: IO[str], *args: str, **popen: Any) -> subprocess.Popen[str]:
+    """`hplan ARGS` started in `cwd`, its output into `log`."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "hplan", *args], env=env, cwd=cwd, stdout=log, stderr=subprocess.STDOUT, **popen
     )
 
 
@@ -134,11 +142,6 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
 
 def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str], server: GatedServer) -> None:
     one = [*data, f"runs_dir={tmp_path / 'one'}", f"llm.cache_path={tmp_path / 'one.sqlite'}"]
-    started = time.monotonic()
-    alone = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
-    print(f"one process: {time.monotonic() - started:.1f}s for {LIMIT} episodes")
-    assert alone.returncode == 0, alone.stderr
-
     # one episode at a time in each job, so that the kill lands between the first and the last record
     runs, cache = tmp_path / "sweep", tmp_path / "sweep.sqlite"
     sharded = [*data, f"runs_dir={runs}", f"llm.cache_path={cache}", f"eval.limit={LIMIT}", "eval.concurrency=1"]
@@ -146,43 +149,45 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str],
     shard0, shard1 = (
         eval_dir(compose([*sharded, f"eval.num_shards={SHARDS}", f"eval.shard={i}"]), SPLIT) for i in (0, 1)
     )
-    with (tmp_path / "sweep-1.log").open("w") as out:
-        first = subprocess.Popen(
-            [sys.executable, "-m", "hplan", *sweep],
-            env=cluster,
-            cwd=tmp_path,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            preexec_fn=hears_ctrl_c,
-        )
-        try:
-            _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1, poll_s=0.01)
-            server.hold()  # both jobs wait on their next answer: shard 0 stops part way
-            job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
-            subprocess.run(["scancel", job], env=cluster, check=True)
-            _wait(f"end of the cancelled job {job}'s processes", lambda: _tasks(cluster, job) == [])
-            server.gate.set()  # shard 1 goes on to its end
-            _wait("end of shard 1's job", lambda: not _jobs(cluster))
-            # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits on
-            # it until stopped, as a user stops it with Ctrl-C
-            first.send_signal(signal.SIGINT)
-            first.wait(timeout=EVENT_S)
-        finally:
-            first.kill()
-    killed_at = _finished(shard0 / "episodes.jsonl")
-    assert 1 <= killed_at < LIMIT // SHARDS, f"the kill did not land part way ({killed_at} records)"
-    assert first.returncode != 0
-    assert _finished(shard1 / "episodes.jsonl") == LIMIT // SHARDS
-    kept = (shard0 / "episodes.jsonl").read_bytes()
+    alone = None
+    try:
+        with (tmp_path / "sweep-1.log").open("w") as out:
+            first = _start(cluster, tmp_path, out, *sweep, preexec_fn=hears_ctrl_c)
+            try:
+                _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1, poll_s=0.01)
+                server.hold()  # both jobs wait on their next answer: shard 0 stops part way
+                job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
+                subprocess.run(["scancel", job], env=cluster, check=True)
+                _wait(f"end of the cancelled job {job}'s processes", lambda: _tasks(cluster, job) == [])
+                server.gate.set()  # shard 1 goes on to its end
+                # the same eval in one process (its own cache), while the cluster's jobs end and resume
+                with (tmp_path / "one.log").open("w") as log:
+                    alone = _start(cluster, tmp_path, log, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
+                _wait("end of shard 1's job", lambda: not _jobs(cluster))
+                # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits
+                # on it until stopped, as a user stops it with Ctrl-C
+                first.send_signal(signal.SIGINT)
+                first.wait(timeout=EVENT_S)
+            finally:
+                first.kill()
+        killed_at = _finished(shard0 / "episodes.jsonl")
+        assert 1 <= killed_at < LIMIT // SHARDS, f"the kill did not land part way ({killed_at} records)"
+        assert first.returncode != 0
+        assert _finished(shard1 / "episodes.jsonl") == LIMIT // SHARDS
+        kept = (shard0 / "episodes.jsonl").read_bytes()
 
-    started = time.monotonic()
-    again = _hplan(cluster, tmp_path, *sweep)
-    print(f"sweep rerun: {time.monotonic() - started:.1f}s, resuming shard 0 from {killed_at} records")
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert _finished(shard0 / "episodes.jsonl") == LIMIT // SHARDS
-    assert (shard0 / "episodes.jsonl").read_bytes().startswith(kept)  # resumed after its records, not redone
-    merged = _hplan(cluster, tmp_path, "merge", "--split", SPLIT, f"eval.num_shards={SHARDS}", *sharded)
-    assert merged.returncode == 0, merged.stderr
+        started = time.monotonic()
+        again = _hplan(cluster, tmp_path, *sweep)
+        print(f"sweep rerun: {time.monotonic() - started:.1f}s, resuming shard 0 from {killed_at} records")
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert _finished(shard0 / "episodes.jsonl") == LIMIT // SHARDS
+        assert (shard0 / "episodes.jsonl").read_bytes().startswith(kept)  # resumed after its records, not redone
+        merged = _hplan(cluster, tmp_path, "merge", "--split", SPLIT, f"eval.num_shards={SHARDS}", *sharded)
+        assert merged.returncode == 0, merged.stderr
+        assert alone.wait(timeout=EVENT_S) == 0, (tmp_path / "one.log").read_text()
+    finally:
+        if alone is not None:
+            alone.kill()
 
     for name in ("episodes.jsonl", "metrics.json"):
         whole = (eval_dir(compose([*one, f"eval.limit={LIMIT}"]), SPLIT) / name).read_bytes()
