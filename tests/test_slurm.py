@@ -23,7 +23,7 @@ from hplan.config import compose
 from hplan.llm.cache import ResponseCache
 from hplan.llm.server import Faults
 from hplan.planner.offline import VERSION
-from hplan.stages.pipeline import eval_dir
+from hplan.stages import pipeline
 
 pytestmark = [pytest.mark.slow, pytest.mark.slurm]
 
@@ -121,14 +121,12 @@ def test_sharded_sweep_on_slurm_matches_one_process_and_resumes_a_cancelled_job(
 ):
     data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"encoder.cache_dir={cache_dir / 'encoders'}",
             f"pool.path={tmp_path / 'gt.jsonl'}", "planner=llm_planner"]  # fmt: skip
-    made = _hplan(cluster, tmp_path, "pool", *data)
-    assert made.returncode == 0, made.stderr
-    # the offline answers, recorded once, then served over HTTP by a server the test can hold: the kill below
-    # lands part way whatever the machine's speed (an event the test controls, not a guess of how long the
-    # offline learner takes)
+    # the pool, and the offline answers recorded once (in this process: they are the test's setup), then
+    # served over HTTP by a server the test can hold: the kill below lands part way whatever the machine's
+    # speed (an event the test controls, not a guess of how long the offline learner takes)
     record = [*data, f"runs_dir={tmp_path / 'record'}", f"llm.cache_path={tmp_path / 'record.sqlite'}"]
-    recorded = _hplan(cluster, tmp_path, "eval", "--split", SPLIT, "--limit", str(LIMIT), *record)
-    assert recorded.returncode == 0, recorded.stderr
+    pipeline.make_pool(compose(data))
+    pipeline.evaluate(compose([*record, f"eval.limit={LIMIT}", "eval.processes=1"]), SPLIT)
     answers = ResponseCache(tmp_path / "record.sqlite")
     server = GatedServer(answers=answers.answers(), faults=Faults(latency_s=LATENCY_S)).start()
     answers.close()
@@ -147,7 +145,7 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str],
     sharded = [*data, f"runs_dir={runs}", f"llm.cache_path={cache}", f"eval.limit={LIMIT}", "eval.concurrency=1"]
     sweep = ["sweep", "hydra/launcher=slurm", f"eval.num_shards={SHARDS}", "eval.shard=0,1", *sharded]
     shard0, shard1 = (
-        eval_dir(compose([*sharded, f"eval.num_shards={SHARDS}", f"eval.shard={i}"]), SPLIT) for i in (0, 1)
+        pipeline.eval_dir(compose([*sharded, f"eval.num_shards={SHARDS}", f"eval.shard={i}"]), SPLIT) for i in (0, 1)
     )
     alone = None
     try:
@@ -190,8 +188,8 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str],
             alone.kill()
 
     for name in ("episodes.jsonl", "metrics.json"):
-        whole = (eval_dir(compose([*one, f"eval.limit={LIMIT}"]), SPLIT) / name).read_bytes()
-        assert (eval_dir(compose(sharded), SPLIT) / name).read_bytes() == whole, name
+        whole = (pipeline.eval_dir(compose([*one, f"eval.limit={LIMIT}"]), SPLIT) / name).read_bytes()
+        assert (pipeline.eval_dir(compose(sharded), SPLIT) / name).read_bytes() == whole, name
 
     # both jobs (and the resumed one) recorded into one cache exactly the requests one process asks, each paid once
     shared, alone_cache = ResponseCache(cache), ResponseCache(tmp_path / "one.sqlite")
