@@ -20,17 +20,19 @@ from pathlib import Path
 import pytest
 from conftest import ended, worker_pids
 
+from hplan.config import compose
+from hplan.stages import pipeline
+
 SPLIT, LIMIT = "valid_seen", 12
 RESULTS = ("episodes.jsonl", "metrics.json")
 
 
 @pytest.fixture(scope="module")
 def data(alfred_root, cache_dir, tmp_path_factory) -> list[str]:
-    """Overrides naming the data and a pool made once (the pool does not involve the encoder)."""
+    """Overrides naming the data and a pool made once, in this process (the pool does not involve the encoder)."""
     pool = tmp_path_factory.mktemp("determinism") / "gt.jsonl"
     data = [f"data.root={alfred_root}", f"data.cache_dir={cache_dir}", f"pool.path={pool}"]
-    made = subprocess.run([sys.executable, "-m", "hplan", "pool", *data], capture_output=True, text=True)
-    assert made.returncode == 0, made.stderr
+    pipeline.make_pool(compose(data))
     return data
 
 

@@ -47,9 +47,9 @@ def test_same_command_twice_gives_identical_files(cli_pipeline, tmp_path):
             assert (outs[0] / name).read_bytes() == (other / name).read_bytes(), name
 
 
-def _eval_cmd(common: list[str], runs: Path, cache: Path, limit: int) -> list[str]:
-    return [sys.executable, "-m", "hplan", "eval", "--limit", str(limit), *common, f"runs_dir={runs}",
-            f"eval.dir={runs}/eval/offline", f"llm.cache_path={cache}", "eval.concurrency=2"]  # fmt: skip
+def _eval_args(common: list[str], runs: Path, cache: Path, limit: int) -> list[str]:
+    return ["eval", "--limit", str(limit), *common, f"runs_dir={runs}", f"eval.dir={runs}/eval/offline",
+            f"llm.cache_path={cache}", "eval.concurrency=2"]  # fmt: skip
 
 
 @pytest.mark.slow
@@ -57,14 +57,16 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(cli_pipeline, t
     common = cli_pipeline
     limit = 24
     whole = tmp_path / "whole"
-    done = subprocess.run(_eval_cmd(common, whole, tmp_path / "whole.sqlite", limit), capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr
+    done = hplan(*_eval_args(common, whole, tmp_path / "whole.sqlite", limit))  # the reference, in this process
+    assert done.exit_code == 0, done.output
     runs, cache = tmp_path / "killed", tmp_path / "killed.sqlite"
     log = run_dir(runs, limit) / "episodes.jsonl"
     rng = random.Random(7)
     for kill_after in (2, 9, 17):  # records written before the kill; the kill lands a random moment later
         proc = subprocess.Popen(
-            _eval_cmd(common, runs, cache, limit), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+            [sys.executable, "-m", "hplan", *_eval_args(common, runs, cache, limit)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
         )
         while proc.poll() is None and (not log.exists() or len(log.read_text().splitlines()) <= kill_after):
             time.sleep(0.02)
@@ -73,9 +75,9 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(cli_pipeline, t
         proc.wait()
     with log.open("a") as f:  # and a crash in the middle of a write
         f.write('{"kind": "episode", "episode_id": "torn')
-    resumed = subprocess.run(_eval_cmd(common, runs, cache, limit), capture_output=True, text=True)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "torn last line" in resumed.stderr
+    with pytest.warns(UserWarning, match="dropped a torn last line"):
+        resumed = hplan(*_eval_args(common, runs, cache, limit))
+    assert resumed.exit_code == 0, resumed.output
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
     assert len(ids) == len(set(ids)) == limit
     for name in ("episodes.jsonl", "metrics.json"):
@@ -283,10 +285,10 @@ def test_ctrl_c_stops_cleanly_and_says_how_to_resume(cli_pipeline, tmp_path):
             assert all(json.loads(x) for x in lines) and 3 <= len(lines) - 1 < 40  # whole records only
             assert not (log.parent / "metrics.json").exists()
             server.gate.set()
-            resumed = subprocess.run(cmd, capture_output=True, text=True)
+            resumed = hplan(*cmd[3:])  # the same command, in this process
         finally:
             server.gate.set()
-    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.exit_code == 0, resumed.output
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
     assert len(ids) == len(set(ids)) == 40
 
