@@ -7,7 +7,6 @@ from __future__ import annotations
 import asyncio
 import gc
 import json
-import shutil
 import sqlite3
 from collections import Counter
 from collections.abc import Iterator
@@ -173,10 +172,14 @@ def snapshot(*folders: Path) -> dict[str, tuple[int, int]]:
 
 def test_cli_prints_the_bill_and_leaves_the_users_files_alone(base, cache_dir, tmp_path):
     """The pools, response cache and encoder cache a user's run names are untouched (the encoder cache is a
-    copy of its own: other tests, in other workers, write to the shared one meanwhile)."""
+    store of its own, with the shared one's vectors: other tests, in other workers, write to that meanwhile),
+    the vector store read while a run holds it open, its last commits in its write-ahead log."""
     gc.collect()  # connections other tests left to the collector close now, not while this test looks
     work = Path(compose(base).pool.path).parent
-    encoders = shutil.copytree(cache_dir / "encoders", tmp_path / "encoders")
+    encoders, name = tmp_path / "encoders", encoder_name(compose(base).encoder.model)
+    users = VectorStore.of(name, encoders)  # open until the test ends, as a run's would be
+    users.add_from(VectorStore.path_of(name, cache_dir / "encoders"))
+    assert users.path.with_name(users.path.name + "-wal").exists()
     before = snapshot(work, encoders)
     args = ["--split", "valid_unseen", "--limit", "2", *base, f"encoder.cache_dir={encoders}", "llm=gpt-4-turbo",
             "planner=no_hindsight", "eval.limit=4"]  # fmt: skip

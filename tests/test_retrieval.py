@@ -270,12 +270,25 @@ def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
     got = store.get(TEXTS)
     assert got.keys() == vectors.keys() and all(np.array_equal(got[t], v) for t, v in vectors.items())
     assert files(theirs) == before  # not even a -wal made and removed: the folder was not written
-    live = retrieval.VectorStore.of("m", tmp_path / "live")  # open, with a write-ahead log: not even read
+    # a store a run has open, its last commits in the write-ahead log: read with the log, no file written
+    live = retrieval.VectorStore.of("m", tmp_path / "live")
     live.put({"another text": vectors[TEXTS[0]]})
+    assert {p.name[-4:] for p in live.path.parent.iterdir()} == {"lite", "-wal", "-shm"}
     before = files(live.path.parent)
     store.add_from(live.path)
-    assert "another text" not in store.get(["another text"])
+    assert np.array_equal(store.get(["another text"])["another text"], vectors[TEXTS[0]])
     assert files(live.path.parent) == before
+    # one a killed run left, its log's commits in no database page yet: read, the data files left as they were
+    killed = tmp_path / "killed"
+    write = "import os, sys, numpy as n, pathlib; from hplan.retrieval import VectorStore as S; " + (
+        "S.of('m', pathlib.Path(sys.argv[1])).put({'a killed text': n.ones(4, dtype=n.float32)}); os._exit(0)"
+    )
+    subprocess.run([sys.executable, "-c", write, killed], check=True)
+    data = {name: times for name, times in files(killed).items() if not name.endswith("-shm")}
+    assert any(name.endswith("-wal") for name in data)
+    store.add_from(retrieval.VectorStore.path_of("m", killed))
+    assert np.array_equal(store.get(["a killed text"])["a killed text"], np.ones(4, dtype=np.float32))
+    assert {name: times for name, times in files(killed).items() if not name.endswith("-shm")} == data
     damaged = tmp_path / "damaged.sqlite"
     damaged.write_bytes(b"not a database" * 100)
     with pytest.raises(UsageError, match=f"{damaged}: not a usable store of encoder vectors"):

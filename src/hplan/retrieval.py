@@ -218,26 +218,35 @@ class VectorStore:
 
     def add_from(self, path: Path) -> None:
         """Add the vectors of the store file at `path` (it must exist): each text's vector depends on the text
-        alone, so they are the vectors this store would be given. That store is only read, as immutable: no
-        lock is taken and nothing is made beside it (a SQLite reader's -wal and -shm), so its folder is not
-        written and may be read-only. A store with a write-ahead log beside it (a run has it open, or was
-        killed) may change under such a reader: it is left alone, and nothing is taken."""
-        if path.with_name(path.name + "-wal").exists():
+        alone, so they are the vectors this store would be given. That store is only read, and nothing is made
+        beside it, so its folder may be read-only. Without a write-ahead log it is read as immutable (no lock
+        taken); with one (a run has it open, or was killed) through a read-only connection, which reads the log
+        too and takes SQLite's read lock, so that a run writing meanwhile is seen as of one of its commits
+        (after a kill, SQLite may rebuild the log's index, -shm). A log without that index is left alone, and
+        nothing is taken: reading it would make one; so is a store a writer holds locked past the timeout."""
+        wal, index = (path.with_name(path.name + suffix) for suffix in ("-wal", "-shm"))
+        logged = wal.exists()
+        if logged and not index.exists():
             return
-        with closing(sqlite3.connect(f"{path.resolve().as_uri()}?immutable=1", uri=True)) as source:
-            try:
+        uri = f"{path.resolve().as_uri()}?{'mode=ro' if logged else 'immutable=1'}"
+        try:
+            with closing(sqlite3.connect(uri, uri=True)) as source:
                 (bad,) = source.execute(
                     "SELECT count(*) FROM vectors WHERE typeof(vector) != 'blob' OR length(vector) % 4 != 0"
                 ).fetchone()
-                rows = source.execute("SELECT text, vector FROM vectors")
-            except sqlite3.DatabaseError as error:
-                raise _unusable(path, error) from None
-            if bad:
-                raise _unusable(path, sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays"))
-            with self._guard():
-                self._db.execute("BEGIN IMMEDIATE")
-                self._db.executemany("INSERT OR IGNORE INTO vectors VALUES (?, ?)", rows)
-                self._db.execute("COMMIT")
+                if bad:
+                    raise _unusable(path, sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays"))
+                rows = source.execute("SELECT text, vector FROM vectors").fetchall()
+        except sqlite3.OperationalError as error:
+            if logged and error.sqlite_errorcode in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_CANTOPEN):
+                return
+            raise _unusable(path, error) from None
+        except sqlite3.DatabaseError as error:
+            raise _unusable(path, error) from None
+        with self._guard():
+            self._db.execute("BEGIN IMMEDIATE")
+            self._db.executemany("INSERT OR IGNORE INTO vectors VALUES (?, ?)", rows)
+            self._db.execute("COMMIT")
 
     def get(self, texts: Sequence[str]) -> dict[str, np.ndarray]:
         """The stored vectors of those of `texts` the store holds."""
