@@ -21,6 +21,7 @@ def test_smoke_experiment_runs_end_to_end(alfred_root, cache_dir, tmp_path):
         f"runs_dir={tmp_path / 'runs'}",
         f"pool.path={tmp_path / 'gt.jsonl'}",
         f"llm.cache_path={tmp_path / 'llm.sqlite'}",
+        "eval.processes=1",  # beside the other xdist worker, forked workers would only contend for the cores
     ]
     runner = CliRunner()
     for command in (["pool"], ["collect"], ["relabel"]):
