@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -151,13 +152,16 @@ def test_data_check_exit_codes(alfred_root, valid_seen, tmp_path):
 )
 def test_workspace_holds_data_and_runs(workdir, env, alfred_root, tmp_path, monkeypatch):
     """The data cache and the runs go into the workspace, wherever the command is typed; the CLI returns to
-    the folder it started in (it may run inside a Python process)."""
+    the folder it started in and leaves Python's warnings as it found them (it may run inside a Python
+    process)."""
     here = tmp_path / "here"
     (here / "ws").mkdir(parents=True)
     monkeypatch.chdir(here)
     args = [*workdir, "replay", "--split", "valid_seen", "--limit", "2", f"data.root={alfred_root}"]
+    showwarning = warnings.showwarning
     result = runner.invoke(app, args, env=env)
     assert result.exit_code == 0, result.output
+    assert warnings.showwarning is showwarning
     assert json.loads((here / "ws/runs/replay/valid_seen-expert/metrics.json").read_text())["overall"]["SR"] == 1.0
     assert list((here / "ws/data/cache").glob("index-valid_seen-*"))
     assert sorted(p.name for p in here.iterdir()) == ["ws"] and Path.cwd() == here

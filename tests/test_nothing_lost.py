@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 from hplan.artifacts import JsonlLog, read_jsonl, write_jsonl
 from hplan.cli import app
-from hplan.errors import UsageError
+from hplan.errors import HplanWarning, UsageError
 from hplan.llm.cache import ResponseCache
 
 runner = CliRunner()
@@ -138,7 +138,7 @@ def test_a_torn_last_line_is_dropped_with_a_warning(tmp_path):
     JsonlLog(path, HEAD, expected=3).append({"episode_id": "a"})
     with path.open("a") as f:
         f.write('{"episode_id": "b", "go')
-    with pytest.warns(UserWarning, match="dropped a torn last line"):
+    with pytest.warns(HplanWarning, match="dropped a torn last line"):
         log = JsonlLog(path, HEAD, expected=3)
     log.append({"episode_id": "c"})
     assert [r.get("episode_id") for r in lines(path)] == [None, "a", "c"]

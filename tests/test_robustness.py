@@ -75,9 +75,10 @@ def test_sigkill_and_resume_loses_nothing_and_pays_nothing_twice(cli_pipeline, t
         proc.wait()
     with log.open("a") as f:  # and a crash in the middle of a write
         f.write('{"kind": "episode", "episode_id": "torn')
-    with pytest.warns(UserWarning, match="dropped a torn last line"):
-        resumed = hplan(*_eval_args(common, runs, cache, limit))
+    resumed = hplan(*_eval_args(common, runs, cache, limit))
     assert resumed.exit_code == 0, resumed.output
+    warned = [line for line in resumed.stderr.splitlines() if "torn" in line]  # one line, not Python's three
+    assert warned == [f"warning: {log}: dropped a torn last line (the run was stopped mid-write)"]
     ids = [json.loads(x)["episode_id"] for x in log.read_text().splitlines()[1:]]
     assert len(ids) == len(set(ids)) == limit
     for name in ("episodes.jsonl", "metrics.json"):

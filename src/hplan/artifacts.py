@@ -31,7 +31,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from hplan import __version__
 from hplan.config import PROJECT_ROOT, config_hash
-from hplan.errors import UsageError
+from hplan.errors import HplanWarning, UsageError
 from hplan.files import umask, write_atomic
 from hplan.records import Header, check_version
 
@@ -377,7 +377,9 @@ class JsonlLog:
             with self.path.open("ab") as f:
                 f.write(b"\n")
         elif tail:
-            warnings.warn(f"{self.path}: dropped a torn last line (the run was stopped mid-write)", stacklevel=3)
+            warnings.warn(
+                f"{self.path}: dropped a torn last line (the run was stopped mid-write)", HplanWarning, stacklevel=3
+            )
             os.truncate(self.path, end)
         if not records:  # new, or stopped before its header was written
             write_atomic(self.path, dumps(head) + "\n")

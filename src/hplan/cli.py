@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import shlex
 import sys
+import warnings
 from collections.abc import Callable
 from functools import partial, wraps
 from pathlib import Path
@@ -25,7 +26,7 @@ from hplan.alfred.dataset import Episode, check_split, config_episodes, read_spl
 from hplan.alfred.stats import split_stats
 from hplan.alfred.vocab import TASK_TYPES
 from hplan.config import compose, config_groups, slug, workspace
-from hplan.errors import HplanError, Interrupted, UsageError
+from hplan.errors import HplanError, HplanWarning, Interrupted, UsageError
 from hplan.intervals import METRICS
 from hplan.llm.backends import BudgetExceeded
 from hplan.llm.cli import app as llm_app
@@ -79,6 +80,14 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             raise typer.Exit(2) from None
 
     return wrapper
+
+
+def _show_warning(python: Callable[..., None], message: Warning | str, category: type[Warning], *where: Any) -> None:
+    """hplan's own warnings as one yellow line on stderr; any other as Python shows it (`python`)."""
+    if issubclass(category, HplanWarning):
+        errors.print(f"[bold yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+    else:
+        python(message, category, *where)
 
 
 def _fail(exc: HplanError) -> NoReturn:
@@ -146,10 +155,13 @@ def main(
         False, "--version", callback=_print_version, is_eager=True, help="Print hplan's version and exit."
     ),
 ) -> None:
-    """Run the command in the workspace, and return to the folder it started in after it (so that the CLI
-    leaves a Python process that calls it as it was)."""
+    """Run the command in the workspace, hplan's warnings shown as one line, and return to the folder it
+    started in after it, Python's warnings as they were (so that the CLI leaves a Python process that calls it
+    as it was)."""
     ctx.call_on_close(partial(os.chdir, os.getcwd()))
     os.chdir(workspace(workdir))
+    ctx.call_on_close(partial(setattr, warnings, "showwarning", warnings.showwarning))
+    warnings.showwarning = partial(_show_warning, warnings.showwarning)
 
 
 @app.command(**OVERRIDES)

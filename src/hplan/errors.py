@@ -1,4 +1,5 @@
-"""The errors hplan reports to a user: one line that names the thing and what to do, and an exit code."""
+"""The errors hplan reports to a user: one line that names the thing and what to do, and an exit code; and
+the warnings it gives while a run goes on."""
 
 from __future__ import annotations
 
@@ -37,3 +38,8 @@ class Interrupted(HplanError):
     """The user stopped a run (Ctrl-C); what is done is kept and the same command resumes."""
 
     exit_code = 130
+
+
+class HplanWarning(UserWarning):
+    """Something hplan repaired or left out while the run goes on (a torn last line it dropped, say): the CLI
+    shows it as one line, `warning: ...`, not as Python's file, line and source."""
