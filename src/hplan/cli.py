@@ -82,12 +82,21 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def _show_warning(python: Callable[..., None], message: Warning | str, category: type[Warning], *where: Any) -> None:
-    """hplan's own warnings as one yellow line on stderr; any other as Python shows it (`python`)."""
+def _show_warning(
+    python: Callable[..., None],
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: Any = None,
+    line: str | None = None,
+) -> None:
+    """hplan's own warnings as one yellow line on stderr; any other as Python shows it (`python`, with
+    `warnings.showwarning`'s arguments)."""
     if issubclass(category, HplanWarning):
         errors.print(f"[bold yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
     else:
-        python(message, category, *where)
+        python(message, category, filename, lineno, file, line)
 
 
 def _fail(exc: HplanError) -> NoReturn:
