@@ -231,18 +231,15 @@ class VectorStore:
         uri = f"{path.resolve().as_uri()}?{'mode=ro' if logged else 'immutable=1'}"
         try:
             with closing(sqlite3.connect(uri, uri=True)) as source:
-                (bad,) = source.execute(
-                    "SELECT count(*) FROM vectors WHERE typeof(vector) != 'blob' OR length(vector) % 4 != 0"
-                ).fetchone()
-                if bad:
-                    raise _unusable(path, sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays"))
-                rows = source.execute("SELECT text, vector FROM vectors").fetchall()
+                rows = source.execute("SELECT text, vector FROM vectors").fetchall()  # one read: one snapshot
         except sqlite3.OperationalError as error:
             if logged and error.sqlite_errorcode in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_CANTOPEN):
                 return
             raise _unusable(path, error) from None
         except sqlite3.DatabaseError as error:
             raise _unusable(path, error) from None
+        if bad := sum(not isinstance(vector, bytes) or len(vector) % 4 != 0 for _, vector in rows):
+            raise _unusable(path, sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays"))
         with self._guard():
             self._db.execute("BEGIN IMMEDIATE")
             self._db.executemany("INSERT OR IGNORE INTO vectors VALUES (?, ?)", rows)
