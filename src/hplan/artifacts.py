@@ -41,7 +41,11 @@ def _git(*args: str) -> str | None:
     if PROJECT_ROOT is None:
         return None
     try:
-        out = subprocess.run(["git", "-C", str(PROJECT_ROOT), *args], capture_output=True, text=True, timeout=5)
+        # --no-optional-locks: `git status` would refresh the checkout's index under index.lock, and a user's
+        # git command at that moment would fail on the lock
+        out = subprocess.run(
+            ["git", "--no-optional-locks", "-C", str(PROJECT_ROOT), *args], capture_output=True, text=True, timeout=5
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout if out.returncode == 0 else None
