@@ -256,7 +256,28 @@ def files(folder: Path) -> dict[str, tuple[int, int]]:
     return {p.name: (p.stat().st_mtime_ns, p.stat().st_size) for p in [folder, *folder.iterdir()]}
 
 
-def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
+def _written_while_read(path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """`path`, which a run opens, writes 3000 vectors to and closes (a checkpoint into the file) during the
+    first read of it, as a progress handler on the reader's connection makes happen."""
+    connect = sqlite3.connect
+
+    def run() -> int:
+        monkeypatch.setattr(retrieval.sqlite3, "connect", connect)
+        writer = retrieval.VectorStore(path)
+        writer.put({f"u{i}": np.full(384, -i, dtype=np.float32) for i in range(3000)})
+        writer._db.close()
+        return 0
+
+    def reader(*args, **kwargs):
+        db = connect(*args, **kwargs)
+        db.set_progress_handler(lambda: db.set_progress_handler(None, 0) or run(), 200)
+        return db
+
+    monkeypatch.setattr(retrieval.sqlite3, "connect", reader)
+    return path
+
+
+def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path, monkeypatch):
     theirs, mine = tmp_path / "theirs", tmp_path / "mine"
     vectors = {t: np.full(4, i, dtype=np.float32) for i, t in enumerate(TEXTS)}
     retrieval.VectorStore.of("m", theirs).put(vectors)
@@ -289,6 +310,14 @@ def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path):
     store.add_from(retrieval.VectorStore.path_of("m", killed))
     assert np.array_equal(store.get(["a killed text"])["a killed text"], np.ones(4, dtype=np.float32))
     assert {name: times for name, times in files(killed).items() if not name.endswith("-shm")} == data
+    # one a run opens, writes and closes while it is read as immutable (no lock): that read is dropped
+    closed = retrieval.VectorStore.of("m", tmp_path / "closed")
+    closed.put({f"t{i}": np.full(384, i, dtype=np.float32) for i in range(3000)})
+    del closed
+    gc.collect()
+    racing = retrieval.VectorStore.of("m", tmp_path / "racing")
+    racing.add_from(_written_while_read(retrieval.VectorStore.path_of("m", tmp_path / "closed"), monkeypatch))
+    assert racing.get([f"t{i}" for i in range(3000)]) == {}
     damaged = tmp_path / "damaged.sqlite"
     damaged.write_bytes(b"not a database" * 100)
     with pytest.raises(UsageError, match=f"{damaged}: not a usable store of encoder vectors"):

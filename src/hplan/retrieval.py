@@ -218,26 +218,35 @@ class VectorStore:
 
     def add_from(self, path: Path) -> None:
         """Add the vectors of the store file at `path` (it must exist): each text's vector depends on the text
-        alone, so they are the vectors this store would be given. That store is only read, and nothing is made
-        beside it, so its folder may be read-only. Without a write-ahead log it is read as immutable (no lock
-        taken); with one (a run has it open, or was killed) through a read-only connection, which reads the log
-        too and takes SQLite's read lock, so that a run writing meanwhile is seen as of one of its commits
-        (after a kill, SQLite may rebuild the log's index, -shm). A log without that index is left alone, and
-        nothing is taken: reading it would make one; so is a store a writer holds locked past the timeout."""
+        alone, so they are the vectors this store would be given. That store is only read. Without a
+        write-ahead log it is read as immutable, taking no lock and making nothing beside it (its folder may be
+        read-only); a read that a run's writes overlapped (it opened the store, wrote and closed it meanwhile)
+        is dropped, and nothing is taken. With a log (a run has it open, or was killed) it is read through a
+        read-only connection, which reads the log too and takes SQLite's read lock, so that a run writing
+        meanwhile is seen as of one of its commits; SQLite marks its reads in the log's index (-shm) and
+        rebuilds that after a kill, and if the run closes the store between the check for its log and the
+        read, SQLite leaves an empty log and index beside it. A log without its index is left alone, and
+        nothing is taken (reading it would make one); so is a store a writer holds locked past the timeout."""
         wal, index = (path.with_name(path.name + suffix) for suffix in ("-wal", "-shm"))
         logged = wal.exists()
         if logged and not index.exists():
             return
+        before = _stamp(path)
         uri = f"{path.resolve().as_uri()}?{'mode=ro' if logged else 'immutable=1'}"
+        failure: sqlite3.DatabaseError | None = None
         try:
             with closing(sqlite3.connect(uri, uri=True)) as source:
                 rows = source.execute("SELECT text, vector FROM vectors").fetchall()  # one read: one snapshot
         except sqlite3.OperationalError as error:
             if logged and error.sqlite_errorcode in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_CANTOPEN):
                 return
-            raise _unusable(path, error) from None
+            failure = error
         except sqlite3.DatabaseError as error:
-            raise _unusable(path, error) from None
+            failure = error
+        if not logged and (wal.exists() or _stamp(path) != before):
+            return  # written during a read that took no lock: what it read may be part old, part new
+        if failure is not None:
+            raise _unusable(path, failure)
         if bad := sum(not isinstance(vector, bytes) or len(vector) % 4 != 0 for _, vector in rows):
             raise _unusable(path, sqlite3.DatabaseError(f"{bad} of its vectors are not float32 arrays"))
         with self._guard():
@@ -283,6 +292,15 @@ class VectorStore:
                 if isinstance(error, sqlite3.DatabaseError):
                     raise _unusable(self.path, error) from None
                 raise
+
+
+def _stamp(path: Path) -> tuple[int, int, int] | None:
+    """What changes when a file is written or replaced: its inode, size and mtime (None: it is gone)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
 
 
 def _unusable(path: Path, error: Exception) -> UsageError:
