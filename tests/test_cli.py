@@ -204,3 +204,25 @@ def test_ctrl_c_during_the_clis_imports_is_one_line():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 130, done.stderr
     assert done.stderr == "error: stopped by Ctrl-C before the command began: nothing was done\n"
+
+
+def test_a_warning_that_python_makes_an_error_is_one_line_and_exit_1(capsys):
+    """With `-W error` (or PYTHONWARNINGS=error) hplan's own warning stops the command: one line, no
+    traceback."""
+    import typer
+
+    from hplan.cli import reports_errors
+    from hplan.errors import HplanWarning
+
+    @reports_errors
+    def command() -> None:
+        warnings.warn("runs/x/episodes.jsonl: dropped a torn last line", HplanWarning, stacklevel=1)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(typer.Exit) as stopped:
+            command()
+    assert stopped.value.exit_code == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: runs/x/episodes.jsonl: dropped a torn last line (a warning;")
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1

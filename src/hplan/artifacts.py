@@ -381,10 +381,10 @@ class JsonlLog:
             with self.path.open("ab") as f:
                 f.write(b"\n")
         elif tail:
+            os.truncate(self.path, end)  # before the warning, which `-W error` makes an exception
             warnings.warn(
                 f"{self.path}: dropped a torn last line (the run was stopped mid-write)", HplanWarning, stacklevel=3
             )
-            os.truncate(self.path, end)
         if not records:  # new, or stopped before its header was written
             write_atomic(self.path, dumps(head) + "\n")
             return []

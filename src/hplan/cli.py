@@ -26,7 +26,7 @@ from hplan.alfred.dataset import Episode, check_split, config_episodes, read_spl
 from hplan.alfred.stats import split_stats
 from hplan.alfred.vocab import TASK_TYPES
 from hplan.config import compose, config_groups, slug, workspace
-from hplan.errors import HplanError, HplanWarning, Interrupted, UsageError
+from hplan.errors import HplanError, HplanWarning, Interrupted, RunFailed, UsageError
 from hplan.intervals import METRICS
 from hplan.llm.backends import BudgetExceeded
 from hplan.llm.cli import app as llm_app
@@ -67,6 +67,8 @@ def reports_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
             return fn(*args, **kwargs)
         except HplanError as exc:
             _fail(exc)
+        except HplanWarning as exc:  # a warning Python's filter turned into an error (-W error)
+            _fail(RunFailed(f"{exc} (a warning; Python's warning filter made it an error and the run stop)"))
         except KeyboardInterrupt:  # a stage without a count of its own to report (pool, relabel)
             _fail(Interrupted("stopped by Ctrl-C; what was finished is kept"))
         except PermissionError as exc:
