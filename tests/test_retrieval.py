@@ -318,6 +318,10 @@ def test_a_store_takes_the_vectors_of_another_which_it_only_reads(tmp_path, monk
     racing = retrieval.VectorStore.of("m", tmp_path / "racing")
     racing.add_from(_written_while_read(retrieval.VectorStore.path_of("m", tmp_path / "closed"), monkeypatch))
     assert racing.get([f"t{i}" for i in range(3000)]) == {}
+    being_made = tmp_path / "new.sqlite"  # as a run's first open leaves it for a moment: no table yet
+    being_made.touch()
+    store.add_from(being_made)
+    assert being_made.read_bytes() == b"" and store.get(TEXTS).keys() == vectors.keys()
     damaged = tmp_path / "damaged.sqlite"
     damaged.write_bytes(b"not a database" * 100)
     with pytest.raises(UsageError, match=f"{damaged}: not a usable store of encoder vectors"):

@@ -226,7 +226,8 @@ class VectorStore:
         meanwhile is seen as of one of its commits; SQLite marks its reads in the log's index (-shm) and
         rebuilds that after a kill, and if the run closes the store between the check for its log and the
         read, SQLite leaves an empty log and index beside it. A log without its index is left alone, and
-        nothing is taken (reading it would make one); so is a store a writer holds locked past the timeout."""
+        nothing is taken (reading it would make one); so is a store a writer holds locked past the timeout, and
+        one with no table yet (a run is making it)."""
         wal, index = (path.with_name(path.name + suffix) for suffix in ("-wal", "-shm"))
         logged = wal.exists()
         if logged and not index.exists():
@@ -236,6 +237,8 @@ class VectorStore:
         failure: sqlite3.DatabaseError | None = None
         try:
             with closing(sqlite3.connect(uri, uri=True)) as source:
+                if not source.execute("SELECT 1 FROM sqlite_master").fetchone():
+                    return  # no table yet: a store being made (or an empty file), nothing to take
                 rows = source.execute("SELECT text, vector FROM vectors").fetchall()  # one read: one snapshot
         except sqlite3.OperationalError as error:
             if logged and error.sqlite_errorcode in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_CANTOPEN):
