@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack
 from pathlib import Path
 from typing import IO, Any
 
@@ -147,27 +148,25 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str],
     shard0, shard1 = (
         pipeline.eval_dir(compose([*sharded, f"eval.num_shards={SHARDS}", f"eval.shard={i}"]), SPLIT) for i in (0, 1)
     )
-    alone = None
-    try:
-        with (tmp_path / "sweep-1.log").open("w") as out:
-            first = _start(cluster, tmp_path, out, *sweep, preexec_fn=hears_ctrl_c)
-            try:
-                _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1, poll_s=0.01)
-                server.hold()  # both jobs wait on their next answer: shard 0 stops part way
-                job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
-                subprocess.run(["scancel", job], env=cluster, check=True)
-                _wait(f"end of the cancelled job {job}'s processes", lambda: _tasks(cluster, job) == [])
-                server.gate.set()  # shard 1 goes on to its end
-                # the same eval in one process (its own cache), while the cluster's jobs end and resume
-                with (tmp_path / "one.log").open("w") as log:
-                    alone = _start(cluster, tmp_path, log, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
-                _wait("end of shard 1's job", lambda: not _jobs(cluster))
-                # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits
-                # on it until stopped, as a user stops it with Ctrl-C
-                first.send_signal(signal.SIGINT)
-                first.wait(timeout=EVENT_S)
-            finally:
-                first.kill()
+    with ExitStack() as running:  # the sweep and the one-process eval, killed if the test fails before their end
+        sweep_log = running.enter_context((tmp_path / "sweep-1.log").open("w"))
+        first = _start(cluster, tmp_path, sweep_log, *sweep, preexec_fn=hears_ctrl_c)
+        running.callback(first.kill)
+        _wait("first record of shard 0", lambda: _finished(shard0 / "episodes.jsonl") >= 1, poll_s=0.01)
+        server.hold()  # both jobs wait on their next answer: shard 0 stops part way
+        job = next(j for j in _jobs(cluster) if j.endswith("_0"))  # the sweep's job 0 is eval.shard=0
+        subprocess.run(["scancel", job], env=cluster, check=True)
+        _wait(f"end of the cancelled job {job}'s processes", lambda: _tasks(cluster, job) == [])
+        server.gate.set()  # shard 1 goes on to its end
+        # the same eval in one process (its own cache), while the cluster's jobs end and resume
+        with (tmp_path / "one.log").open("w") as log:
+            alone = _start(cluster, tmp_path, log, "eval", "--split", SPLIT, "--limit", str(LIMIT), *one)
+        running.callback(alone.kill)
+        _wait("end of shard 1's job", lambda: not _jobs(cluster))
+        # without accounting submitit cannot tell a cancelled job from a running one: the sweep waits on it
+        # until stopped, as a user stops it with Ctrl-C
+        first.send_signal(signal.SIGINT)
+        first.wait(timeout=EVENT_S)
         killed_at = _finished(shard0 / "episodes.jsonl")
         assert 1 <= killed_at < LIMIT // SHARDS, f"the kill did not land part way ({killed_at} records)"
         assert first.returncode != 0
@@ -183,9 +182,6 @@ def _sweep_and_compare(cluster: dict[str, str], tmp_path: Path, data: list[str],
         merged = _hplan(cluster, tmp_path, "merge", "--split", SPLIT, f"eval.num_shards={SHARDS}", *sharded)
         assert merged.returncode == 0, merged.stderr
         assert alone.wait(timeout=EVENT_S) == 0, (tmp_path / "one.log").read_text()
-    finally:
-        if alone is not None:
-            alone.kill()
 
     for name in ("episodes.jsonl", "metrics.json"):
         whole = (pipeline.eval_dir(compose([*one, f"eval.limit={LIMIT}"]), SPLIT) / name).read_bytes()

@@ -1,5 +1,5 @@
-"""Writing a file so that no reader ever sees half of it: the lowest layer, used by the data index, the
-caches and the run artifacts alike."""
+"""Writing a file so that no reader ever sees half of it, and telling whether a file changed: the lowest layer,
+used by the data index, the caches and the run artifacts alike."""
 
 from __future__ import annotations
 
@@ -30,3 +30,13 @@ def write_atomic(path: Path, data: bytes | str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def file_id(path: Path) -> tuple[int, ...] | None:
+    """Which file is at `path`, as it is now: its device, inode, size and mtime, which a write or a replacement
+    changes (None: none)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns

@@ -24,7 +24,7 @@ from hplan.alfred.rollout import Subgoal, expert_rollout
 from hplan.alfred.vocab import INTERACTIONS, OBJECT_TYPES, TASK_TYPES, type_of_id
 from hplan.config import DataConfig
 from hplan.errors import DataError, HplanError, UsageError
-from hplan.files import write_atomic
+from hplan.files import file_id, write_atomic
 
 INDEX_VERSION = 7  # bump whenever what the index holds (or what a valid trajectory is) changes
 PDDL_KEYS = ("object_target", "parent_target", "toggle_target", "mrecep_target", "object_sliced")
@@ -204,7 +204,7 @@ _entries: dict[tuple[Path, str], tuple[tuple, list[tuple[str, int]]]] = {}
 def split_entries(root: Path, split_file: str, split: str, max_file_mb: float = MAX_FILE_MB) -> list[tuple[str, int]]:
     """(task, repeat_idx) pairs of `split`, in the split file's order."""
     path = root / split_file
-    key, now = (path.absolute(), split), (_file_id(path), max_file_mb)
+    key, now = (path.absolute(), split), (file_id(path), max_file_mb)
     seen = _entries.get(key)
     if seen is not None and seen[0] == now and now[0] is not None:
         return list(seen[1])
@@ -544,20 +544,11 @@ def _trials(
     index = _index_path(cache_dir, root, split)
     key = index.absolute()  # the same file whatever the working directory when it is looked up again
     seen = _loaded.get(key)
-    if seen is not None and seen[0] == (stamp, _file_id(index)):
+    if seen is not None and seen[0] == (stamp, file_id(index)):
         return dict(seen[1])
     trials = _read_or_build(index, stamp, root, split, tasks, max_file_mb)
-    _loaded[key] = ((stamp, _file_id(index)), trials)
+    _loaded[key] = ((stamp, file_id(index)), trials)
     return dict(trials)
-
-
-def _file_id(path: Path) -> tuple[int, ...] | None:
-    """Which file is at `path`, as it is now (None: none)."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
 def _read_or_build(
